@@ -6,4 +6,9 @@ into static configuration (closed over) and a traced parameter pytree (passed in
 step can be jitted, scanned, differentiated and vmapped.
 """
 
+from granjax import _xla_flags
+
+# Before any JAX computation: XLA:CPU reduction settings (see granjax._xla_flags).
+_xla_flags.apply()
+
 __version__ = "0.1.0"

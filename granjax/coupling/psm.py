@@ -29,6 +29,7 @@ import numpy as np
 
 from granjax.coupling.footprint import Footprint
 from granjax.dem.particles import omega_cross
+from granjax.lbm.layout import components
 
 
 def psm_weight(solid_fraction: jax.Array, tau: jax.Array) -> jax.Array:
@@ -67,7 +68,8 @@ def solid_collision(f: jax.Array, feq_fluid: jax.Array, feq_solid: jax.Array,
     written as a stack of slices, which XLA fuses into the collision (a gather it would not).
     """
     neq = f - feq_fluid
-    neq_opposite = jnp.stack([neq[int(k)] for k in opposite])
+    parts = components(neq)
+    neq_opposite = jnp.stack([parts[int(k)] for k in opposite])
     return neq_opposite - (f - feq_solid)
 
 
@@ -79,12 +81,13 @@ def momentum_to_solid(weight: jax.Array, omega_solid: jax.Array,
     `velocities` is the lattice's static (Q, D) integer velocity set: the moment is written
     as signed sums of populations, which XLA fuses with what produces them.
     """
-    components = []
+    omega_solid = components(omega_solid)
+    moment = []
     for d in range(velocities.shape[1]):
         terms = [omega_solid[q] * int(velocities[q, d]) for q in range(velocities.shape[0])
                  if velocities[q, d] != 0]
-        components.append(sum(terms))
-    return -weight[..., None] * jnp.stack(components, axis=-1)
+        moment.append(sum(terms))
+    return -weight[..., None] * jnp.stack(moment, axis=-1)
 
 
 def particle_force_torque(fp: Footprint, stencil_momentum: jax.Array,

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -71,6 +72,7 @@ def bounce_back(lattice: VelocitySet, walls: BounceBack, f_post: jax.Array,
     """
     dtype = f_post.dtype
     moves = wall_velocity is not None and bool(walls.moving_links.any())
+    f_post, f_streamed = components(f_post), components(f_streamed)
     out = []
     for i in range(lattice.q):
         if not walls.links[i].any():

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 from granjax.lbm.macroscopic import momentum_flux_neq
 
 CollisionName = Literal["bgk", "trt"]
@@ -77,7 +78,7 @@ def smagorinsky_tau(lattice: VelocitySet, tau0: jax.Array | float, f: jax.Array,
                     feq: jax.Array, rho: jax.Array,
                     smagorinsky_constant: jax.Array | float) -> jax.Array:
     """Local tau_eff (*grid) of the Smagorinsky closure from Pi^neq (Hou et al. 1996)."""
-    pi = momentum_flux_neq(lattice, f, feq)
+    pi = components(momentum_flux_neq(lattice, f, feq))
     # Off-diagonal components appear twice in Pi_ab Pi_ab.
     weights = [1.0 if a == b else 2.0 for a in range(lattice.d) for b in range(a, lattice.d)]
     pi2 = sum(wt * pi[k] * pi[k] for k, wt in enumerate(weights))
@@ -113,7 +114,8 @@ def trt_increment(lattice: VelocitySet, f: jax.Array, feq: jax.Array, omega_plus
     """Omega_i = -omega+ (n_i + n_opp(i))/2 - omega- (n_i - n_opp(i))/2, n = f - f^eq."""
     neq = f - feq
     # A static permutation written as a stack of slices, which XLA fuses (a gather it would not).
-    neq_opp = jnp.stack([neq[int(k)] for k in lattice.opp])
+    parts = components(neq)
+    neq_opp = jnp.stack([parts[int(k)] for k in lattice.opp])
     even = 0.5 * (neq + neq_opp)
     odd = 0.5 * (neq - neq_opp)
     return -omega_plus * even - omega_minus * odd

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 
 
 def project(lattice: VelocitySet, i: int, vector: jax.Array | list) -> jax.Array | float:
@@ -47,6 +48,7 @@ def equilibrium(lattice: VelocitySet, rho: jax.Array, u: jax.Array, *,
     accurately than rho itself (it is, in zero-centred storage).
     """
     inv_cs2 = 1.0 / lattice.cs2
+    u = components(u)
     usq = sum(u[a] * u[a] for a in range(lattice.d))
     if zero_centred and drho is None:
         drho = rho - 1.0

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from granjax.lbm.equilibrium import project
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 
 
 def guo_source(lattice: VelocitySet, u: jax.Array, force: jax.Array,
@@ -38,6 +39,7 @@ def guo_source(lattice: VelocitySet, u: jax.Array, force: jax.Array,
     inv_cs2 = 1.0 / lattice.cs2
     odd_pref = (1.0 - 0.5 * omega_minus) * inv_cs2
     even_pref = 1.0 - 0.5 * omega_plus
+    u, force = components(u), components(force)
     uf = sum(u[a] * force[a] for a in range(lattice.d))
     out = []
     for i in range(lattice.q):

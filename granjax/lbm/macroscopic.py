@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 
 
 def density(f: jax.Array) -> jax.Array:
@@ -28,6 +29,7 @@ def density(f: jax.Array) -> jax.Array:
 
 def momentum(lattice: VelocitySet, f: jax.Array) -> jax.Array:
     """sum_i c_i f_i, shape (D, *grid) [lu] (no force shift)."""
+    f = components(f)
     comps = []
     for a in range(lattice.d):
         plus = [f[i] for i in range(lattice.q) if lattice.c[i, a] == 1]
@@ -54,7 +56,7 @@ def momentum_flux_neq(lattice: VelocitySet, f: jax.Array, feq: jax.Array) -> jax
 
     Returned as the D(D+1)/2 independent components (xx, xy, ..., yy, ...), shape (K, *grid).
     """
-    neq = f - feq
+    neq = components(f - feq)
     comps = []
     for a in range(lattice.d):
         for b in range(a, lattice.d):

@@ -12,11 +12,13 @@ import jax
 import jax.numpy as jnp
 
 from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
 
 
 def stream(lattice: VelocitySet, f: jax.Array) -> jax.Array:
     """Periodic pull streaming of f (Q, *grid)."""
     axes = tuple(range(lattice.d))
+    f = components(f)
     return jnp.stack([
         f[i] if not lattice.c[i].any()
         else jnp.roll(f[i], shift=tuple(int(s) for s in lattice.c[i]), axis=axes)
@@ -27,6 +29,7 @@ def stream(lattice: VelocitySet, f: jax.Array) -> jax.Array:
 def unstream(lattice: VelocitySet, f: jax.Array) -> jax.Array:
     """The inverse of `stream`: f_i(x) <- f_i(x + c_i) (used to set initial states)."""
     axes = tuple(range(lattice.d))
+    f = components(f)
     return jnp.stack([
         f[i] if not lattice.c[i].any()
         else jnp.roll(f[i], shift=tuple(-int(s) for s in lattice.c[i]), axis=axes)
