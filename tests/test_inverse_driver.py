@@ -288,3 +288,25 @@ def test_ensemble_members_equal_separate_runs(cache, tmp_path):
         for key in ("runout", "final_height", "front_history"):
             np.testing.assert_allclose(np.asarray(batch[key][k]), np.asarray(alone[key]),
                                        rtol=1e-12)
+
+
+def test_vectorised_ensemble_equals_the_sequential_one(cache):
+    """Two packings as one vmap batch (the DEM's rebuild decision shared over the batch) give
+    the sequential (`lax.map`) ensemble's observables to rounding, through neighbour
+    rebuilds (each member rebuilds exactly when it would alone)."""
+    from granjax.inverse import make_ensemble
+
+    doc = _doc("dry_collapse", cache)
+    other = dict(doc, column=dict(doc["column"], packing_seed=4))
+    stacked_column(other, cache)
+    kwargs = dict(n_steps=1000, front_every=250, segment=(50, 10))
+    sequential = make_ensemble(doc, (3, 4), **kwargs)
+    vectorised = make_ensemble(doc, (3, 4), vectorise=True, **kwargs)
+    out_seq, final_seq = jax.jit(sequential.simulate)(sequential.forward.params)
+    out_vec, final_vec = jax.jit(vectorised.simulate)(vectorised.forward.params)
+    moved = np.any(np.asarray(final_seq.neighbours.reference_position)
+                   != np.asarray(sequential.states.neighbours.reference_position), axis=(1, 2))
+    assert moved.any(), "no member rebuilt its neighbour list: the test would not cover it"
+    for key in ("runout", "final_height", "front_history", "height_profile"):
+        np.testing.assert_allclose(np.asarray(out_vec[key]), np.asarray(out_seq[key]),
+                                   rtol=1e-12, atol=1e-15)

@@ -289,7 +289,8 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
                  n_steps: int | None = None, segment: int | tuple[int, ...] | None = None,
                  checkpoint: str = "nested", front_every: int | None = None,
                  packing_seed: int | None = None, extra_capacity: int | None = None,
-                 coarse_grain_spec: CoarseGrainSpec | None = None) -> Forward:
+                 coarse_grain_spec: CoarseGrainSpec | None = None,
+                 batch_axis: str | None = None) -> Forward:
     """Build the differentiable forward model of a dry or immersed collapse config.
 
     Args:
@@ -302,6 +303,9 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
       extra_capacity: neighbour slots per particle added for differentiable runs.
       coarse_grain_spec: if given, the final solid fraction and velocity coarse-grained on
         a grid of spacing 2 width over the tank are observables too.
+      batch_axis: the `jax.vmap` axis name this model's steps will run under, if any: the
+        DEM then takes its neighbour-rebuild decision once for the batch
+        (`DEMStatic.batch_axis`). Such a model only runs inside that vmap.
     """
     doc = as_document(doc_or_path)
     if checkpoint not in CHECKPOINTS:
@@ -320,7 +324,8 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
     doc.finish()
 
     scene = build_scene(cfg, dem_params)
-    static = differentiable_static(scene.static, extra_capacity)
+    static = dataclasses.replace(differentiable_static(scene.static, extra_capacity),
+                                 batch_axis=batch_axis)
     _, dem_step = make_dem(static)
     # The packed column's state with the pair list reallocated into the larger buffers.
     dem_state = make_reallocate(scene.static)(

@@ -14,9 +14,12 @@ picks the default from `experiments/gradient_quality.py`):
    lowers those columns by a fraction of a grain layer (the trimmed counts are recorded), and
    all members share one neighbour-buffer layout (`dem_initial_state(neighbours_like=...)`)
    and the time step and lattice units of the first seed. Members run one after another
-   (`lax.map`) unless `vectorise=True`: under `vmap` the neighbour rebuild's `lax.cond`
-   becomes a select, so every member would rebuild its list at every step (measured on CPU:
-   an order of magnitude slower); on an accelerator the batch may still win.
+   (`lax.map`) unless `vectorise=True`, which runs them as one `vmap` batch whose DEM takes
+   the neighbour-rebuild decision once for the batch (`DEMStatic.batch_axis`, as the
+   viscosity sweep does): without it the rebuild's `lax.cond` would become a select and
+   every member would rebuild at every step. Both give the same numbers; which is faster
+   depends on the device (a batch fills an accelerator; on CPU the sequential form is not
+   slower).
 2. **smoothed** (`smoothed_gradient`): the gradient of the Gaussian-smoothed objective
    E_eps[F(theta + sigma eps)] by antithetic perturbations, g = <(F(theta + sigma eps) -
    F(theta - sigma eps)) eps / (2 sigma)>, with common packings for both signs. It needs no
@@ -56,6 +59,7 @@ from granjax.inverse.parameters import set_parameters
 from granjax.scenes.collapse import packing_spec
 
 Array = jax.Array
+ENSEMBLE_AXIS = "ensemble"     # the vmap axis a vectorised ensemble shares its rebuilds over
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +72,9 @@ class Ensemble:
       seeds: the packing seeds.
       count: grains per member after trimming.
       trimmed: grains removed from the top of each member.
-      vectorise: run members as one `vmap` batch instead of sequentially (`lax.map`).
+      vectorise: run members as one `vmap` batch instead of sequentially (`lax.map`); the
+        forward model is then built for that batch (`make_forward(batch_axis=...)`) and
+        runs only inside it.
     """
 
     forward: Forward
@@ -85,7 +91,8 @@ class Ensemble:
     def simulate(self, params: Any) -> tuple[dict[str, Array], Any]:
         """Pure: per-member observables (leading axis M) and final states."""
         if self.vectorise:
-            return jax.vmap(self.forward.simulate, in_axes=(None, 0))(params, self.states)
+            return jax.vmap(self.forward.simulate, in_axes=(None, 0),
+                            axis_name=ENSEMBLE_AXIS)(params, self.states)
         return jax.lax.map(lambda s: self.forward.simulate(params, s), self.states)
 
     def observe(self, params: Any) -> dict[str, Array]:
@@ -122,7 +129,8 @@ def make_ensemble(doc_or_path: Any, seeds: Sequence[int], *, vectorise: bool = F
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ConfigError(f"seeds = {list(seeds)} must be distinct non-negative integers")
     doc = as_document(doc_or_path)
-    forward = make_forward(doc.data, packing_seed=seeds[0], **forward_kwargs)
+    forward = make_forward(doc.data, packing_seed=seeds[0],
+                           batch_axis=ENSEMBLE_AXIS if vectorise else None, **forward_kwargs)
     cfg, static = forward.config, forward.static
     dem_params = forward.params.dem if hasattr(forward.params, "dem") else forward.params
     packings = [load_or_deposit(packing_spec(dataclasses.replace(cfg, packing_seed=s),
