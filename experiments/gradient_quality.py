@@ -19,7 +19,12 @@ Reported per horizon: mean and standard deviation over members (the single-packi
 the standard error of the M-member mean, and the bias of that mean against the reference.
 Writes `experiments/gradient_quality.csv`, `out/gradient_quality/gradient_quality.png`.
 
-    nice -n 10 .venv/bin/python experiments/gradient_quality.py [--quick | --replot]
+`--immersed`: the same column in a fluid of 10x water's viscosity (1e-2 Pa s, 4 cells per
+diameter, float64), 4 packings, horizons tau_c / 4 ... 2 tau_c (the coupled step costs ~20x
+the dry one here); writes `experiments/gradient_quality_immersed.csv` and
+`out/gradient_quality/gradient_quality_immersed.png`.
+
+    nice -n 10 .venv/bin/python experiments/gradient_quality.py [--quick | --replot] [--immersed]
 """
 
 from __future__ import annotations
@@ -52,6 +57,9 @@ SCENE = {
     # t_c / 10 (stable to t_c / pi for the linear spring) halves the study's cost.
     "integration": {"steps_per_contact": 10},
 }
+# The immersed variant: the tank filled with a fluid ten times as viscous as water (the
+# viscous end of the paper's inertial regime), coarse lattice to keep the study affordable.
+FLUID = {"viscosity": 1.0e-2, "density": 1000.0, "cells_per_diameter": 4}
 SEEDS = tuple(range(6))
 NAMES = ("friction", "restitution")
 CHUNKS_PER_TAU = 4                      # horizons and the truncation window in tau_c / 4
@@ -60,26 +68,43 @@ FD_STEP = 0.05                          # relative central-difference step (and 
 PAIRS = 2
 
 
-def main(quick: bool = False) -> None:
+def _scene(immersed: bool) -> dict:
+    if not immersed:
+        return SCENE
+    scene = dict(SCENE, fluid=dict(FLUID))
+    scene["scene"] = dict(SCENE["scene"], kind="immersed_collapse",
+                          name="gradient_quality_immersed")
+    return scene
+
+
+def _suffix(immersed: bool) -> str:
+    return "_immersed" if immersed else ""
+
+
+def main(quick: bool = False, immersed: bool = False) -> None:
     """`quick`: 2 packings, horizons tau_c / 40 and / 20, results under out/ only (a smoke
-    test of the script, not a result)."""
+    test of the script, not a result). `immersed`: the column in a fluid (module docstring)."""
     global SEEDS, CHUNKS_PER_TAU, HORIZON_CHUNKS
+    if immersed:
+        SEEDS, HORIZON_CHUNKS = tuple(range(4)), (1, 2, 4, 8)
     if quick:
         SEEDS, CHUNKS_PER_TAU, HORIZON_CHUNKS = (0, 1), 40, (1, 2)
     OUT.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    ensemble = make_ensemble(SCENE, SEEDS, n_steps=1, checkpoint="none")
+    ensemble = make_ensemble(_scene(immersed), SEEDS, n_steps=1, checkpoint="none")
     forward = ensemble.forward
     chunk = round(forward.collapse_time / CHUNKS_PER_TAU / forward.time_step)
     n_chunks = max(HORIZON_CHUNKS)
-    theta0 = jnp.asarray([float(get_parameter(forward.params, n)) for n in NAMES])
+    theta0 = jnp.asarray([float(get_parameter(forward.params, n, units=forward.units))
+                          for n in NAMES])
     steps = FD_STEP * theta0
     print(f"{ensemble.size} packings of {ensemble.count} discs (trimmed {ensemble.trimmed}); "
           f"tau_c = {forward.collapse_time:.4f} s = {chunk * CHUNKS_PER_TAU} steps of "
           f"{forward.time_step:.3e} s")
 
     def params_of(theta):
-        return set_parameters(forward.params, dict(zip(NAMES, theta, strict=True)))
+        return set_parameters(forward.params, dict(zip(NAMES, theta, strict=True)),
+                              units=forward.units)
 
     def runout(params, state):
         return forward.deposit(state)["runout"]
@@ -131,12 +156,12 @@ def main(quick: bool = False) -> None:
     print(f"truncated gradients: {time.perf_counter() - wall0:.0f} s", flush=True)
 
     rows = summarise(values, jac, trunc, np.asarray(eps), np.asarray(steps), forward, chunk)
-    path = (OUT if quick else HERE) / "gradient_quality.csv"
+    path = (OUT if quick else HERE) / f"gradient_quality{_suffix(immersed)}.csv"
     with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    figure = plot(rows, OUT / "gradient_quality.png")
+    figure = plot(rows, OUT / f"gradient_quality{_suffix(immersed)}.png", immersed)
     print(f"wrote {path} and {figure} in {time.perf_counter() - wall0:.0f} s wall, "
           f"{time.process_time():.0f} s CPU", flush=True)
     for row in rows:
@@ -186,16 +211,17 @@ def _horizon_axis(ax, horizons) -> None:
     ax.minorticks_off()
 
 
-def replot() -> Path:
+def replot(immersed: bool = False) -> Path:
     """The figure again from the committed CSV (no simulation)."""
-    with (HERE / "gradient_quality.csv").open() as fh:
+    suffix = _suffix(immersed)
+    with (HERE / f"gradient_quality{suffix}.csv").open() as fh:
         rows = [{k: v if k in ("parameter", "estimator") else float(v) for k, v in r.items()}
                 for r in csv.DictReader(fh)]
     OUT.mkdir(parents=True, exist_ok=True)
-    return plot(rows, OUT / "gradient_quality.png")
+    return plot(rows, OUT / f"gradient_quality{suffix}.png", immersed)
 
 
-def plot(rows, path: Path) -> Path:
+def plot(rows, path: Path, immersed: bool = False) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -236,7 +262,9 @@ def plot(rows, path: Path) -> Path:
         ax.set_xlabel("horizon t / tau_c")
         ax.set_ylabel("single-packing std / |reference|")
         ax.legend(fontsize=7)
-    fig.suptitle("Runout gradient quality: dry 2D column, "
+    medium = (f"2D column in a {FLUID['viscosity']:g} Pa s fluid" if immersed
+              else "dry 2D column")
+    fig.suptitle(f"Runout gradient quality: {medium}, "
                  f"{len(SEEDS)} packings, FD step and sigma {FD_STEP:.0%} of theta")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -245,7 +273,9 @@ def plot(rows, path: Path) -> Path:
 
 
 if __name__ == "__main__":
+    if "--immersed" in sys.argv:
+        SEEDS, HORIZON_CHUNKS = tuple(range(4)), (1, 2, 4, 8)
     if "--replot" in sys.argv:
-        print(replot())
+        print(replot(immersed="--immersed" in sys.argv))
     else:
-        main(quick="--quick" in sys.argv)
+        main(quick="--quick" in sys.argv, immersed="--immersed" in sys.argv)
