@@ -19,9 +19,8 @@ Reported per horizon: mean and standard deviation over members (the single-packi
 the standard error of the M-member mean, and the bias of that mean against the reference.
 Writes `experiments/gradient_quality.csv`, `out/gradient_quality/gradient_quality.png`.
 
-`--immersed`: the same column in a fluid of 10x water's viscosity (1e-2 Pa s, 4 cells per
-diameter, float64), 4 packings, horizons tau_c / 4 ... 2 tau_c (the coupled step costs ~20x
-the dry one here); writes `experiments/gradient_quality_immersed.csv` and
+`--immersed`: the same column, packings and horizons in a fluid of 10x water's viscosity
+(1e-2 Pa s, 4 cells per diameter, float64); writes `experiments/gradient_quality_immersed.csv` and
 `out/gradient_quality/gradient_quality_immersed.png`.
 
     nice -n 10 .venv/bin/python experiments/gradient_quality.py [--quick | --replot] [--immersed]
@@ -85,8 +84,6 @@ def main(quick: bool = False, immersed: bool = False) -> None:
     """`quick`: 2 packings, horizons tau_c / 40 and / 20, results under out/ only (a smoke
     test of the script, not a result). `immersed`: the column in a fluid (module docstring)."""
     global SEEDS, CHUNKS_PER_TAU, HORIZON_CHUNKS
-    if immersed:
-        SEEDS, HORIZON_CHUNKS = tuple(range(4)), (1, 2, 4, 8)
     if quick:
         SEEDS, CHUNKS_PER_TAU, HORIZON_CHUNKS = (0, 1), 40, (1, 2)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -273,8 +270,6 @@ def plot(rows, path: Path, immersed: bool = False) -> Path:
 
 
 if __name__ == "__main__":
-    if "--immersed" in sys.argv:
-        SEEDS, HORIZON_CHUNKS = tuple(range(4)), (1, 2, 4, 8)
     if "--replot" in sys.argv:
         print(replot(immersed="--immersed" in sys.argv))
     else:
