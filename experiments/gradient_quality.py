@@ -223,6 +223,7 @@ def plot(rows, path: Path, immersed: bool = False) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     styles = {"plain": ("C0", "o", "plain (pathwise), ensemble mean"),
               "smoothed": ("C1", "s", f"smoothed (antithetic, {PAIRS} pairs)"),
@@ -244,7 +245,11 @@ def plot(rows, path: Path, immersed: bool = False) -> Path:
                         yerr=2e3 * np.asarray([q["se_ensemble"] for q in r]), color=color,
                         marker=marker, ls="none", capsize=3, label=label + ", +-2 se")
         _horizon_axis(ax, x)
-        ax.set_yscale("symlog", linthresh=max(1e-3, float(np.min(np.abs(y))) / 3))
+        linthresh = max(1e-3, float(np.min(np.abs(y))) / 3)
+        ax.set_yscale("symlog", linthresh=linthresh)
+        # A tick every third decade: the plain gradient spans up to 30 decades.
+        ax.yaxis.set_major_locator(matplotlib.ticker.SymmetricalLogLocator(
+            base=1000.0, linthresh=linthresh))
         ax.set_title(f"d<L_f>/d {name} over {len(SEEDS)} packings")
         ax.set_ylabel(f"dL_f / d {name} [mm]")
         ax.legend(fontsize=7)
