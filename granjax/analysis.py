@@ -35,6 +35,7 @@ import math
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
+from io import StringIO
 from pathlib import Path
 
 import h5py
@@ -389,26 +390,22 @@ def fits_markdown(comparison: LawComparison, infos: Sequence[RunInfo]) -> str:
 
 def write_fits_csv(path: str | Path, comparison: LawComparison,
                    infos: Sequence[RunInfo]) -> Path:
-    """One row per (law, run or 'all'): parameters, n, RMS, R^2."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["law", "fit_scope", "run", "viscosity_pa_s", "n", "rms", "r2",
-                    "parameters"])
-        rows = [(f, "all runs") for f in comparison.fits.values()]
-        rows.append((comparison.paper, "paper constants"))
-        for f, scope in rows:
-            w.writerow([f.law, scope, "all", "", f.overall.n, f"{f.overall.rms:.6g}",
-                        f"{f.overall.r2:.6g}", _params_text(f.params)])
-            for g, st in f.per_group.items():
-                w.writerow([f.law, scope, infos[g].name, infos[g].viscosity, st.n,
-                            f"{st.rms:.6g}", f"{st.r2:.6g}", ""])
-        for g, f in comparison.mu_t_per_run.items():
-            w.writerow([f.law, "this run", infos[g].name, infos[g].viscosity, f.overall.n,
-                        f"{f.overall.rms:.6g}", f"{f.overall.r2:.6g}",
-                        _params_text(f.params)])
-    return path
+    """One row per (law, run or 'all'): parameters, n, RMS, R^2 (written atomically)."""
+    fh = StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["law", "fit_scope", "run", "viscosity_pa_s", "n", "rms", "r2", "parameters"])
+    rows = [(f, "all runs") for f in comparison.fits.values()]
+    rows.append((comparison.paper, "paper constants"))
+    for f, scope in rows:
+        w.writerow([f.law, scope, "all", "", f.overall.n, f"{f.overall.rms:.6g}",
+                    f"{f.overall.r2:.6g}", _params_text(f.params)])
+        for g, st in f.per_group.items():
+            w.writerow([f.law, scope, infos[g].name, infos[g].viscosity, st.n,
+                        f"{st.rms:.6g}", f"{st.r2:.6g}", ""])
+    for g, f in comparison.mu_t_per_run.items():
+        w.writerow([f.law, "this run", infos[g].name, infos[g].viscosity, f.overall.n,
+                    f"{f.overall.rms:.6g}", f"{f.overall.r2:.6g}", _params_text(f.params)])
+    return io.atomic_write_text(path, fh.getvalue())
 
 
 def write_samples_h5(path: str | Path, samples: RVEData, infos: Sequence[RunInfo],
@@ -583,7 +580,7 @@ def write_report(paths: Sequence[str | Path], out_dir: str | Path, spacing: floa
         log(f"granjax: no fits: {err}")
     if comparison is not None:
         md = out / "fits.md"
-        md.write_text(fits_markdown(comparison, infos))
+        io.atomic_write_text(md, fits_markdown(comparison, infos))
         files += [md, write_fits_csv(out / "fits.csv", comparison, infos)]
     figures = make_figures(out, infos, samples, shapes, comparison, field_time)
     return {"infos": infos, "samples": samples, "comparison": comparison,

@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import h5py
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -304,6 +305,46 @@ def test_fit_loop_held_out_prediction_and_gauss_newton_on_an_analytic_model(tmp_
     assert prediction["data"] == [3.4 + 10.0]
     np.testing.assert_allclose(prediction["fitted"], [3.4 + 10.0], rtol=1e-3)
     assert len(results["loss_history"]) == 301
+
+
+def test_iterate_averaging_reports_the_mean_of_the_last_iterates(tmp_path, monkeypatch):
+    """[optimiser].average_last = N: the fitted value is the mean of the last N iterates in
+    the unconstrained variables (Polyak-Ruppert), not the last iterate; a bad N is refused."""
+    rows = measured.RunoutData(
+        path="line", aspect_ratio=np.array([0.5, 1.0, 2.0]),
+        runout=3.4 + 5.0 * np.array([-0.5, 0.0, 1.0]), runout_error=np.full(3, 0.1),
+        column_length=np.full(3, np.nan), height=np.full(3, np.nan),
+        height_error=np.full(3, np.nan), source=("line",) * 3, tag=("synthetic",) * 3)
+    data = measured.write_runout(rows, tmp_path / "line.csv")
+    changes = {"scene__aspect_ratios": [0.5, 1.0, 2.0], "scene__held_out": [],
+               "loss": [{"kind": "runout", "data": str(data)}],
+               "optimiser": {"learning_rate": 0.2, "iterations": 12, "average_last": 5},
+               "calibration__out_dir": str(tmp_path / "out")}
+    cfg = calibrate.read_calibration(_write_toml(tmp_path / "c.toml", _calibration(**changes)))
+
+    def scenes(cfg, progress):
+        out = []
+        for a in cfg.aspect_ratios:
+            model = _LineModel(a)
+            scene = calibrate.Scene(a, False, model, None, cfg.names, [], a, 0)
+            scene.observe = scene.observe_jit = model.observe
+            scene.targets = [calibrate._file_target(0, cfg.losses[0], a)]
+            out.append(scene)
+        return out
+
+    monkeypatch.setattr(calibrate, "build_scenes", scenes)
+    results = calibrate.fit(cfg, progress=False)
+    history = np.asarray(results["theta_history"])[-5:]
+    z = np.stack([np.asarray(calibrate.to_unconstrained(cfg.parameters, list(th), jnp.float64))
+                  for th in history])
+    expected = np.asarray(calibrate.to_physical(cfg.parameters, jnp.asarray(z.mean(axis=0))))
+    fitted = [results["parameters"][n]["fitted"] for n in cfg.names]
+    np.testing.assert_allclose(fitted, expected, rtol=1e-6)
+    assert not np.allclose(fitted, history[-1], rtol=1e-6)   # 12 steps: still moving
+    assert results["averaged_over"] == 5
+    bad = dict(changes, optimiser={"iterations": 12, "average_last": 14})
+    with pytest.raises(ConfigError, match=r"\[optimiser\].average_last = 14"):
+        calibrate.read_calibration(_write_toml(tmp_path / "bad.toml", _calibration(**bad)))
 
 
 # -- full twins (slow) --------------------------------------------------------------------------

@@ -114,6 +114,7 @@ class Optimiser:
     smoothing: float         # sigma of the smoothed estimator, in the unconstrained z [-]
     pairs: int               # antithetic pairs of the smoothed estimator
     seed: int
+    average_last: int = 0    # fitted value = mean of the last N iterates (0: the last one)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -333,8 +334,12 @@ def read_calibration(path: str | Path) -> CalibrationConfig:
         gradient=opt.choice("gradient", ("plain", "smoothed"), "plain"),
         smoothing=opt.number("smoothing", 0.05, lo=0.0, lo_open=True),
         pairs=opt.integer("pairs", 4, lo=1, hi=1024),
-        seed=opt.integer("seed", 0, lo=0))
+        seed=opt.integer("seed", 0, lo=0),
+        average_last=opt.integer("average_last", 0, lo=0))
     opt.finish()
+    if optimiser.average_last > optimiser.iterations + 1:
+        raise ConfigError(f"{path}: [optimiser].average_last = {optimiser.average_last} must be "
+                          f"<= iterations + 1 = {optimiser.iterations + 1}")
 
     unc = doc.section("uncertainty")
     method = unc.choice("method", ("gauss_newton", "none"), "gauss_newton")
@@ -718,16 +723,22 @@ def fit(cfg: CalibrationConfig, *, progress: bool = True, out_dir: str | Path | 
     opt_state = optimiser.init(z)
     key = jax.random.PRNGKey(cfg.optimiser.seed)
     history = {"loss": [], "theta": []}
+    iterates = []
     build_time = time.perf_counter() - wall_start
+
+    def loss_and_gradient(z, key):
+        value = jnp.zeros((), dtype)
+        grad = jnp.zeros_like(z)
+        for objective in objectives:
+            v, g = objective(z, key)
+            value, grad = value + v, grad + g
+        return value, grad
 
     bar = tqdm(range(n_iter + 1), desc=f"fit {cfg.name}", disable=not progress)
     for it in bar:
         key, sub = jax.random.split(key)
-        value = jnp.zeros((), dtype)
-        grad = jnp.zeros_like(z)
-        for objective in objectives:
-            v, g = objective(z, sub)
-            value, grad = value + v, grad + g
+        value, grad = loss_and_gradient(z, sub)
+        iterates.append(z)
         theta = np.asarray(to_physical(cfg.parameters, z), dtype=np.float64)
         history["loss"].append(float(value))
         history["theta"].append(theta.tolist())
@@ -740,6 +751,14 @@ def fit(cfg: CalibrationConfig, *, progress: bool = True, out_dir: str | Path | 
             break          # the last pass only evaluates the final iterate
         updates, opt_state = optimiser.update(grad, opt_state, z)
         z = optax.apply_updates(z, updates)
+    averaged = None
+    if n_iter and cfg.optimiser.average_last > 1:
+        # Polyak-Ruppert averaging: on a noisy (chaotic) objective the iterates keep
+        # jittering around the optimum at the last step size; their mean is a better
+        # estimate than the last one. Averaged in the unconstrained z, which the bounds map.
+        z = jnp.mean(jnp.stack(iterates[-cfg.optimiser.average_last:]), axis=0)
+        key, sub = jax.random.split(key)
+        averaged = float(loss_and_gradient(z, sub)[0])
     fit_time = time.perf_counter() - wall_start - build_time
 
     theta = to_physical(cfg.parameters, z)
@@ -747,6 +766,8 @@ def fit(cfg: CalibrationConfig, *, progress: bool = True, out_dir: str | Path | 
     uncertainty = (gauss_newton_uncertainty(cfg, scenes, weights, theta)
                    if cfg.uncertainty == "gauss_newton" else None)
     results = _results(cfg, scenes, weights, start, theta, history, uncertainty)
+    if averaged is not None:
+        results.update(final_loss=averaged, averaged_over=cfg.optimiser.average_last)
     results.update(version=__version__, iterations=n_iter, build_seconds=build_time,
                    fit_seconds=fit_time, wall_seconds=time.perf_counter() - wall_start,
                    config_text=cfg.text, config_path=cfg.source, base_config=cfg.base_config)
@@ -814,12 +835,13 @@ def _results(cfg: CalibrationConfig, scenes: list[Scene], weights: dict[int, flo
 
 def write_results(results: dict[str, Any], out_dir: Path, name: str) -> list[Path]:
     """`<name>_results.json` and `<name>_results.h5` (the same content; histories as arrays)."""
-    import h5py
 
-    json_path = out_dir / f"{name}_results.json"
-    json_path.write_text(json.dumps(results, indent=1, default=float))
+    from granjax import io as gio
+
+    json_path = gio.atomic_write_text(out_dir / f"{name}_results.json",
+                                      json.dumps(results, indent=1, default=float))
     h5_path = out_dir / f"{name}_results.h5"
-    with h5py.File(h5_path, "w") as fh:
+    with gio.atomic_h5(h5_path) as fh:
         fh.attrs["granjax_version"] = results["version"]
         fh.attrs["config_text"] = results["config_text"]
         fh.attrs["results_json"] = json.dumps(results, default=float)

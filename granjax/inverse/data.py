@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
 import tomllib
 from collections.abc import Sequence
@@ -48,6 +49,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from granjax import io as gio
 from granjax.config import ConfigError
 
 TAGS = ("P", "S", "S2", "U", "synthetic")
@@ -249,7 +251,7 @@ def write_runout(data: RunoutData, path: str | Path, *, comment: str = "") -> Pa
     path = Path(path)
     columns = _runout_columns(data)
     if path.suffix.lower() in (".h5", ".hdf5"):
-        with h5py.File(path, "w") as fh:
+        with gio.atomic_h5(path) as fh:
             group = fh.create_group("runout")
             for name, column in columns.items():
                 if name in _RUNOUT_TEXT:
@@ -260,14 +262,14 @@ def write_runout(data: RunoutData, path: str | Path, *, comment: str = "") -> Pa
             if comment:
                 group.attrs["comment"] = comment
         return path
-    with path.open("w", newline="") as fh:
-        for line in comment.splitlines():
-            fh.write(f"# {line}\n")
-        writer = csv.writer(fh)
-        writer.writerow(list(columns))
-        for i in range(len(data)):
-            writer.writerow([_cell(columns[c][i]) for c in columns])
-    return path
+    fh = io.StringIO(newline="")
+    for line in comment.splitlines():
+        fh.write(f"# {line}\n")
+    writer = csv.writer(fh)
+    writer.writerow(list(columns))
+    for i in range(len(data)):
+        writer.writerow([_cell(columns[c][i]) for c in columns])
+    return gio.atomic_write_text(path, fh.getvalue())
 
 
 # -- deposit profile ----------------------------------------------------------------------------
@@ -299,17 +301,17 @@ def write_profile(data: ProfileData, path: str | Path) -> Path:
     path = Path(path)
     columns = {"x_over_Lf": data.x, "y_over_Hf": data.y, "y_over_Hf_error": data.error}
     if path.suffix.lower() in (".h5", ".hdf5"):
-        with h5py.File(path, "w") as fh:
+        with gio.atomic_h5(path) as fh:
             group = fh.create_group("profile")
             for name, column in columns.items():
                 group.create_dataset(name, data=np.asarray(column, dtype=np.float64))
         return path
-    with path.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(list(columns))
-        for i in range(len(data.x)):
-            writer.writerow([_cell(float(columns[c][i])) for c in columns])
-    return path
+    fh = io.StringIO(newline="")
+    writer = csv.writer(fh)
+    writer.writerow(list(columns))
+    for i in range(len(data.x)):
+        writer.writerow([_cell(float(columns[c][i])) for c in columns])
+    return gio.atomic_write_text(path, fh.getvalue())
 
 
 # -- published laws as data points --------------------------------------------------------------
