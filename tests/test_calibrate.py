@@ -263,6 +263,18 @@ class _LineModel:
                 "normalised_height": runout}
 
 
+def _line_scenes(cfg, progress):
+    """`calibrate.build_scenes` stand-in: one `_LineModel` per fitted and held-out a."""
+    out = []
+    for a in cfg.aspect_ratios + cfg.held_out:
+        model = _LineModel(a)
+        scene = calibrate.Scene(a, a in cfg.held_out, model, None, cfg.names, [], a, 0)
+        scene.observe = scene.observe_jit = model.observe
+        scene.targets = [calibrate._file_target(0, cfg.losses[0], a)]
+        out.append(scene)
+    return out
+
+
 def test_fit_loop_held_out_prediction_and_gauss_newton_on_an_analytic_model(tmp_path,
                                                                           monkeypatch):
     rows = measured.RunoutData(
@@ -277,17 +289,7 @@ def test_fit_loop_held_out_prediction_and_gauss_newton_on_an_analytic_model(tmp_
                "calibration__out_dir": str(tmp_path / "out")}
     cfg = calibrate.read_calibration(_write_toml(tmp_path / "c.toml", _calibration(**changes)))
 
-    def scenes(cfg, progress):
-        out = []
-        for a in cfg.aspect_ratios + cfg.held_out:
-            model = _LineModel(a)
-            scene = calibrate.Scene(a, a in cfg.held_out, model, None, cfg.names, [], a, 0)
-            scene.observe = scene.observe_jit = model.observe
-            scene.targets = [calibrate._file_target(0, cfg.losses[0], a)]
-            out.append(scene)
-        return out
-
-    monkeypatch.setattr(calibrate, "build_scenes", scenes)
+    monkeypatch.setattr(calibrate, "build_scenes", _line_scenes)
     results = calibrate.fit(cfg, progress=False)
     fitted = [results["parameters"][n]["fitted"] for n in ("friction", "restitution")]
     np.testing.assert_allclose(fitted, [0.34, 0.5], rtol=1e-3)   # exact data, converged
@@ -322,17 +324,7 @@ def test_iterate_averaging_reports_the_mean_of_the_last_iterates(tmp_path, monke
                "calibration__out_dir": str(tmp_path / "out")}
     cfg = calibrate.read_calibration(_write_toml(tmp_path / "c.toml", _calibration(**changes)))
 
-    def scenes(cfg, progress):
-        out = []
-        for a in cfg.aspect_ratios:
-            model = _LineModel(a)
-            scene = calibrate.Scene(a, False, model, None, cfg.names, [], a, 0)
-            scene.observe = scene.observe_jit = model.observe
-            scene.targets = [calibrate._file_target(0, cfg.losses[0], a)]
-            out.append(scene)
-        return out
-
-    monkeypatch.setattr(calibrate, "build_scenes", scenes)
+    monkeypatch.setattr(calibrate, "build_scenes", _line_scenes)
     results = calibrate.fit(cfg, progress=False)
     history = np.asarray(results["theta_history"])[-5:]
     z = np.stack([np.asarray(calibrate.to_unconstrained(cfg.parameters, list(th), jnp.float64))
