@@ -17,14 +17,15 @@ from granjax import observables as obs
 from granjax.config import Document
 from granjax.scenes import build
 from granjax.simulate import scan_steps
+from tests.scenes import collapse_toml
 
-from .test_scene_effects import FLUID, SMALL_COLUMN
+from .test_scene_effects import FLUID
 
 
 @pytest.fixture(scope="module")
 def immersed(tmp_path_factory):
-    text = (SMALL_COLUMN.format(kind="immersed_collapse", cache=tmp_path_factory.mktemp("p"))
-            .replace('dtype = "float32"', 'dtype = "float64"') + FLUID)
+    text = collapse_toml("immersed_collapse", tmp_path_factory.mktemp("p"), name="effects",
+                         dtype="float64", column_height=0.015, run=(0.001, 1)) + FLUID
     sim, _ = build(Document(tomllib.loads(text), "grad.toml"))
     return sim
 

@@ -25,13 +25,13 @@ from granjax.lbm.lattice import D2Q9
 from granjax.lbm.solver import FluidStatic, fluid_params
 from granjax.scenes import build
 from granjax.simulate import nonfinite_fields
-
-from .test_scene_effects import SMALL_COLUMN
+from tests.scenes import collapse_toml
 
 
 @pytest.mark.slow
 def test_lowest_paper_viscosity_with_les_stays_finite(tmp_path):
-    text = (SMALL_COLUMN.format(kind="immersed_collapse", cache=tmp_path)
+    text = (collapse_toml("immersed_collapse", tmp_path, name="effects", column_height=0.015,
+                          run=(0.001, 1))
             + "\n[fluid]\nviscosity = 1.0e-4\ncells_per_diameter = 6\nles = true\n")
     sim, _ = build(Document(tomllib.loads(text), "hard.toml"))
     assert float(sim.attrs["report"]["fluid tau"]) - 0.5 < 1e-3

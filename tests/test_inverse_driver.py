@@ -29,30 +29,7 @@ from granjax.inverse import (
     set_parameters,
 )
 from granjax.scenes.collapse import packing_spec, read_collapse_config
-
-SMALL_DRY = """
-[scene]
-kind = "{kind}"
-name = "inverse"
-dimension = 2
-dtype = "float64"
-[tank]
-length = 0.06
-height = 0.04
-[column]
-length = 0.015
-height = 0.02
-packing_seed = 3
-packing_cache = "{cache}"
-[particles]
-radius = 2.45e-3
-radius_spread = 4.0e-5
-density = 1180.0
-[contact]
-normal_stiffness = 6.0e5
-restitution = 0.6
-friction = 0.34
-"""
+from tests.scenes import collapse_toml
 
 FLUID = """
 [fluid]
@@ -73,7 +50,7 @@ RELATIVE_STEP = 1e-6
 
 
 def _doc(kind, cache, extra=""):
-    return tomllib.loads(SMALL_DRY.format(kind=kind, cache=cache) + extra)
+    return tomllib.loads(collapse_toml(kind, cache, name="inverse", dtype="float64") + extra)
 
 
 def stacked_column(doc: dict, cache: Path) -> None:

@@ -15,33 +15,7 @@ from granjax.config import Document
 from granjax.dem.model import DEMState
 from granjax.lbm.solver import FluidState
 from granjax.scenes import build
-
-SMALL_COLUMN = """
-[scene]
-kind = "{kind}"
-name = "effects"
-dimension = 2
-dtype = "float32"
-[tank]
-length = 0.06
-height = 0.04
-[column]
-length = 0.015
-height = 0.015
-packing_seed = 3
-packing_cache = "{cache}"
-[particles]
-radius = 2.45e-3
-radius_spread = 4.0e-5
-density = 1180.0
-[contact]
-normal_stiffness = 6.0e5
-restitution = 0.6
-friction = 0.34
-[run]
-duration = 0.001
-frames = 1
-"""
+from tests.scenes import collapse_toml
 
 FLUID = """
 [fluid]
@@ -72,8 +46,8 @@ def scenes(tmp_path_factory):
 
 
 def _doc(kind, cache, extra):
-    return Document(tomllib.loads(SMALL_COLUMN.format(kind=kind, cache=cache) + extra),
-                    "effects.toml")
+    text = collapse_toml(kind, cache, name="effects", column_height=0.015, run=(0.001, 1))
+    return Document(tomllib.loads(text + extra), "effects.toml")
 
 
 def test_dry_collapse_allocates_no_lattice(scenes):
