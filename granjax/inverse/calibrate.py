@@ -752,7 +752,7 @@ def fit(cfg: CalibrationConfig, *, progress: bool = True, out_dir: str | Path | 
         updates, opt_state = optimiser.update(grad, opt_state, z)
         z = optax.apply_updates(z, updates)
     averaged = None
-    if n_iter and cfg.optimiser.average_last > 1:
+    if cfg.optimiser.average_last > 1:
         # Polyak-Ruppert averaging: on a noisy (chaotic) objective the iterates keep
         # jittering around the optimum at the last step size; their mean is a better
         # estimate than the last one. Averaged in the unconstrained z, which the bounds map.
