@@ -31,6 +31,9 @@ import jax.numpy as jnp
 
 from granjax.inverse import get_parameter, make_forward, set_parameters
 
+# The coupled step's named scopes (granjax.coupling.coupled), innermost first.
+SCOPES = ("stream", "fluid", "imprint", "hydrodynamic_force", "dem")
+
 
 def _median_time(fn, arg, repeats: int = 3) -> float:
     jax.block_until_ready(fn(arg))
@@ -74,12 +77,15 @@ def main() -> None:
     ap.add_argument("config")
     ap.add_argument("--steps", type=int, default=10, help="steps of the scene's own step")
     ap.add_argument("--top", type=int, default=20, help="thunks listed per program")
+    ap.add_argument("--segment", type=int, default=None,
+                    help="nested checkpointing with this segment length (default: plain scan)")
     ap.add_argument("--trace-dir", default=None)
     args = ap.parse_args()
     trace_root = args.trace_dir or tempfile.mkdtemp(prefix="granjax_profile_")
 
     forward = make_forward(args.config, n_steps=args.steps, front_every=args.steps,
-                           checkpoint="none")
+                           checkpoint="none" if args.segment is None else "nested",
+                           segment=args.segment)
     names = ("friction", "viscosity") if forward.units is not None else ("friction",)
     theta = jnp.asarray([float(get_parameter(forward.params, k, units=forward.units))
                          for k in names])
@@ -104,6 +110,13 @@ def main() -> None:
             op, shape, operands = index.get(name, ("?", "?", 0))
             print(f"{micros / 1e3:8.1f}  {name[:32]:32s} {shape[:24]:24s} {operands:8d}  "
                   f"{op[-60:]}")
+        by_scope: collections.Counter = collections.Counter()
+        for name, micros in totals.items():
+            op = index.get(name, ("", "", 0))[0]
+            by_scope[next((s for s in SCOPES if f"/{s}/" in op or f"({s})" in op),
+                          "other")] += micros
+        print("  by stage (named scopes): " + ", ".join(
+            f"{scope} {micros / 1e3:.1f} ms" for scope, micros in by_scope.most_common()))
     print(f"\nreverse / forward = {medians['reverse'] / medians['forward']:.1f}")
 
 

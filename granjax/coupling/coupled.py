@@ -38,19 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from granjax.coupling.footprint import footprint, solid_fraction_field, stencil_width
-from granjax.coupling.psm import (
-    momentum_to_solid,
-    particle_force_torque,
-    psm_collide,
-    psm_weight,
-    solid_velocity_field,
-)
+from granjax.coupling.moment_form import MomentForm, collide, moments, momentum_to_solid
+from granjax.coupling.psm import particle_force_torque, solid_velocity_field
 from granjax.dem.model import DEMParams, DEMState, DEMStatic, make_dem
 from granjax.dem.particles import particle_volume
-from granjax.lbm.collision import collision_increment, relaxation_rates, tau_from_viscosity
-from granjax.lbm.equilibrium import equilibrium
-from granjax.lbm.forcing import guo_source
-from granjax.lbm.macroscopic import macroscopic
+from granjax.lbm.collision import tau_from_viscosity
 from granjax.lbm.solver import (
     FluidParams,
     FluidState,
@@ -164,8 +156,7 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
     grid = fluid_static.shape
     n_nodes = math.prod(grid)
     dtype = jnp.dtype(fluid_static.dtype)
-    velocities = np.asarray(lattice.c)
-    opposite = np.asarray(lattice.opp)
+    form = MomentForm(lattice, fluid_static.collision)
     fluid_init, _ = make_fluid(fluid_static)
     _, dem_step = make_dem(dem_static)
     width = static.stencil
@@ -203,57 +194,39 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         u_solid = solid_velocity_field(fp, velocity_lu, omega_lu, gamma_sum)
         return fp, gamma, gamma_sum, u_solid
 
-    def collide(params: CoupledParams, f: jax.Array, gamma: jax.Array, u_solid: jax.Array,
-                with_solid_term: bool):
-        """PSM collision of streamed populations f (Q, *nodes) of any node layout.
-
-        Returns f* (and Omega_solid, B when `with_solid_term`). Written for any trailing
-        shape so the same code serves the whole grid and the particles' stencil nodes.
-        """
-        body = params.fluid.body_force.astype(dtype) if fluid_static.forced else None
-        if body is not None:
-            body = body.reshape(body.shape + (1,) * (f.ndim - 1))
-        rho, u = macroscopic(lattice, f, body, zero_centred=True)
-        feq = equilibrium(lattice, rho, u, zero_centred=True, drho=jnp.sum(f, axis=0))
-        tau = tau_from_viscosity(lattice, params.fluid.viscosity.astype(dtype))
-        rates = relaxation_rates(fluid_static.collision, lattice, tau, f, feq, rho,
-                                 params.fluid.smagorinsky_constant.astype(dtype),
-                                 params.fluid.magic.astype(dtype))
-        omega_fluid = collision_increment(fluid_static.collision, lattice, f, feq, rates)
-        if body is not None:
-            omega_fluid = omega_fluid + guo_source(lattice, u, body, rates.plus, rates.minus)
-        weight = psm_weight(gamma, 1.0 / rates.plus)
-
-        def eq(r, v):
-            return equilibrium(lattice, r, v, zero_centred=True)
-
-        f_post, omega_solid = psm_collide(f, omega_fluid, weight, rho, u, u_solid, opposite,
-                                          eq, feq_fluid=feq)
-        return (f_post, omega_solid, weight) if with_solid_term else f_post
-
     def fluid_step(params: CoupledParams, f_post_old: jax.Array, fp, gamma, u_solid):
         """Stream the last post-collision populations, collide with the solid blended in,
         and the momentum given to the solid at the particles' stencil nodes.
 
-        Stream-then-collide, as `granjax.lbm.solver` (measured 2x faster on CPU). XLA:CPU
-        computes each output in its own loop, recomputing what feeds it, so the momentum is
-        not a second whole-grid output: the stencil nodes' populations are gathered and
-        their collision recomputed there (N S nodes instead of the whole lattice).
+        Stream-then-collide, as `granjax.lbm.solver` (measured 2x faster on CPU). The
+        collision goes through the moments (`granjax.coupling.moment_form`), whose reverse
+        pass XLA:CPU builds 5x faster than that of the per-direction operators; the solid's
+        momentum needs only the moments, gathered at the stencil nodes (K planes, not Q).
         """
-        f = streamed_populations(fluid_static, params.fluid, FluidState(f=f_post_old))
-        q = lattice.q
-        f_post = collide(params, f, gamma.reshape(grid), u_solid.reshape((dim, *grid)),
-                         with_solid_term=False)
-        f_nodes = f.reshape(q, -1)[:, fp.node]                                   # (Q, N, S)
-        _, omega_solid, weight = collide(params, f_nodes, gamma[fp.node],
-                                         u_solid[:, fp.node], with_solid_term=True)
-        return f_post, momentum_to_solid(weight, omega_solid, velocities)
+        with jax.named_scope("stream"):
+            f = streamed_populations(fluid_static, params.fluid, FluidState(f=f_post_old))
+        body = params.fluid.body_force.astype(dtype) if fluid_static.forced else None
+        tau0 = tau_from_viscosity(lattice, params.fluid.viscosity.astype(dtype))
+        smagorinsky = params.fluid.smagorinsky_constant.astype(dtype)
+        m = moments(form, f)
+        f_post = collide(form, f, gamma.reshape(grid), u_solid.reshape((dim, *grid)), tau0,
+                         smagorinsky, params.fluid.magic.astype(dtype),
+                         None if body is None else body.reshape((dim,) + (1,) * dim), m=m)
+        m_nodes = m.reshape(m.shape[0], -1)[:, fp.node]                          # (K, N, S)
+        stencil_momentum = momentum_to_solid(
+            form, m_nodes, gamma[fp.node], u_solid[:, fp.node], tau0, smagorinsky,
+            None if body is None else body.reshape(dim, 1, 1))
+        return f_post, stencil_momentum
 
     def step(params: CoupledParams, state: CoupledState) -> CoupledState:
         dem_state = state.dem
-        fp, gamma, gamma_sum, u_solid = imprint(dem_state)
-        f_new, stencil_momentum = fluid_step(params, state.fluid.f, fp, gamma, u_solid)
-        force_lu, torque_lu = particle_force_torque(fp, stencil_momentum, gamma_sum)
+        # The scopes name the stages in profiles (benchmarks/profile_reverse.py).
+        with jax.named_scope("imprint"):
+            fp, gamma, gamma_sum, u_solid = imprint(dem_state)
+        with jax.named_scope("fluid"):
+            f_new, stencil_momentum = fluid_step(params, state.fluid.f, fp, gamma, u_solid)
+        with jax.named_scope("hydrodynamic_force"):
+            force_lu, torque_lu = particle_force_torque(fp, stencil_momentum, gamma_sum)
         force_unit, torque_unit = unit_factors(static, dem_static, params.fluid_density)
         sdt = dem_state.position.dtype
         hydro_force = (force_lu * force_unit).astype(sdt)
@@ -263,7 +236,8 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         def substep(s, _):
             return dem_step(params.dem, s, external, hydro_torque), None
 
-        dem_state = jax.lax.scan(substep, dem_state, None, length=static.substeps)[0]
+        with jax.named_scope("dem"):
+            dem_state = jax.lax.scan(substep, dem_state, None, length=static.substeps)[0]
         return CoupledState(fluid=FluidState(f=f_new), dem=dem_state, hydro_force=hydro_force,
                             hydro_torque=hydro_torque)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Literal, NamedTuple
 
 import jax
@@ -79,9 +80,16 @@ def smagorinsky_tau(lattice: VelocitySet, tau0: jax.Array | float, f: jax.Array,
                     smagorinsky_constant: jax.Array | float) -> jax.Array:
     """Local tau_eff (*grid) of the Smagorinsky closure from Pi^neq (Hou et al. 1996)."""
     pi = components(momentum_flux_neq(lattice, f, feq))
+    return smagorinsky_tau_from_flux(lattice, tau0, pi, rho, smagorinsky_constant)
+
+
+def smagorinsky_tau_from_flux(lattice: VelocitySet, tau0: jax.Array | float,
+                              pi_neq: Sequence[jax.Array], rho: jax.Array,
+                              smagorinsky_constant: jax.Array | float) -> jax.Array:
+    """tau_eff from the independent components (xx, xy, ..., yy, ...) of Pi^neq."""
     # Off-diagonal components appear twice in Pi_ab Pi_ab.
     weights = [1.0 if a == b else 2.0 for a in range(lattice.d) for b in range(a, lattice.d)]
-    pi2 = sum(wt * pi[k] * pi[k] for k, wt in enumerate(weights))
+    pi2 = sum(wt * p * p for wt, p in zip(weights, pi_neq, strict=True))
     # sqrt has an infinite derivative at 0 (fluid at rest): the double-where keeps grad finite.
     positive = pi2 > 0
     pi_norm = jnp.where(positive, jnp.sqrt(jnp.where(positive, pi2, 1.0)), 0.0)

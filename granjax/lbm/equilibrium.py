@@ -6,9 +6,11 @@ The second-order truncation of the Maxwell-Boltzmann distribution on the lattice
     f_i^eq = w_i rho [1 + (c_i.u)/cs2 + (c_i.u)^2/(2 cs2^2) - (u.u)/(2 cs2)]
 
 Its zeroth and first moments are rho and rho u exactly; its second moment is
-rho cs2 I + rho u u, the Euler momentum flux. The loops over directions and axes are unrolled
-at trace time with the integer lattice vectors as constants, so XLA sees only adds and
-multiplies (no gathers, no einsum).
+rho cs2 I + rho u u, the Euler momentum flux. It is written as f^eq = Psi kappa: a static
+(Q, K') basis Psi = w_i [1, c_i, c_i c_i] times K' = 1 + D + D(D+1)/2 per-node coefficients
+kappa(rho, u), the loops unrolled at trace time with the lattice vectors as constants, so XLA
+sees only multiply-adds (no gathers, no einsum). The Guo source (granjax.lbm.forcing) is
+Psi kappa too, which the coupled collision uses to carry both in one set of coefficients.
 
 Zero-centred storage: in float32 the populations f_i ~ w_i carry an ulp of ~3e-8, and the
 rounding of f + Omega is biased enough to drift the total mass by ~1e-4 over 10^4 steps.
@@ -23,21 +25,61 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from granjax.lbm.lattice import VelocitySet
 from granjax.lbm.layout import components
 
 
-def project(lattice: VelocitySet, i: int, vector: jax.Array | list) -> jax.Array | float:
-    """c_i . v for a (D, *grid) field `v`, built from adds and subtracts of its components."""
-    out = None
-    for a in range(lattice.d):
-        ca = int(lattice.c[i, a])
-        if ca == 0:
-            continue
-        term = vector[a] if ca == 1 else (-vector[a] if ca == -1 else ca * vector[a])
-        out = term if out is None else out + term
-    return 0.0 if out is None else out
+def tensor_pairs(d: int) -> list[tuple[int, int]]:
+    """The independent (a, b), a <= b, of a symmetric D x D tensor: xx, xy, ..., yy, ..."""
+    return [(a, b) for a in range(d) for b in range(a, d)]
+
+
+def basis(lattice: VelocitySet) -> np.ndarray:
+    """Psi (Q, K'): the columns w_i, w_i c_ia, w_i c_ia c_ib (a <= b).
+
+    The equilibrium and the Guo source are both Psi kappa for per-node coefficients kappa
+    (K' = 1 + D + D(D+1)/2), which is how the coupled collision's reverse pass stays cheap
+    (granjax.coupling.moment_form).
+    """
+    c = np.asarray(lattice.c, dtype=np.float64)
+    w = np.asarray(lattice.w, dtype=np.float64)
+    cols = [w] + [w * c[:, a] for a in range(lattice.d)]
+    cols += [w * c[:, a] * c[:, b] for a, b in tensor_pairs(lattice.d)]
+    return np.stack(cols, axis=1)
+
+
+def expand(lattice: VelocitySet, coefficients) -> list:
+    """The Q planes (Psi kappa)_i for coefficients kappa (K' planes or scalars), unrolled with
+    the static basis so that XLA sees only multiply-adds."""
+    psi = basis(lattice)
+    out = []
+    for i in range(lattice.q):
+        acc = None
+        for k, weight in enumerate(psi[i]):
+            if weight != 0:
+                term = float(weight) * coefficients[k]
+                acc = term if acc is None else acc + term
+        out.append(acc)
+    return out
+
+
+def equilibrium_coefficients(lattice: VelocitySet, density_term, rho, u) -> list:
+    """kappa with f^eq = Psi kappa: [density_term - rho u.u/(2 cs2), rho u_a/cs2,
+    rho u_a u_b/(2 cs2^2) (off-diagonal pairs twice: (c.u)^2 holds each twice)].
+
+    `density_term` is rho for the full equilibrium, drho = rho - 1 for the zero-centred one
+    (the rest part w_i carries the 1).
+    """
+    inv_cs2 = 1.0 / lattice.cs2
+    d = lattice.d
+    usq = sum(u[a] * u[a] for a in range(d))
+    out = [density_term - 0.5 * inv_cs2 * rho * usq]
+    out += [inv_cs2 * rho * u[a] for a in range(d)]
+    out += [(1.0 if a == b else 2.0) * 0.5 * inv_cs2 * inv_cs2 * rho * u[a] * u[b]
+            for a, b in tensor_pairs(d)]
+    return out
 
 
 def equilibrium(lattice: VelocitySet, rho: jax.Array, u: jax.Array, *,
@@ -47,16 +89,8 @@ def equilibrium(lattice: VelocitySet, rho: jax.Array, u: jax.Array, *,
     With `zero_centred`, returns f^eq - w_i; pass `drho` = rho - 1 when it is known more
     accurately than rho itself (it is, in zero-centred storage).
     """
-    inv_cs2 = 1.0 / lattice.cs2
-    u = components(u)
-    usq = sum(u[a] * u[a] for a in range(lattice.d))
     if zero_centred and drho is None:
         drho = rho - 1.0
-    out = []
-    for i in range(lattice.q):
-        cu = project(lattice, i, u)
-        # The velocity part of the bracket, without its leading 1.
-        shape = inv_cs2 * cu + 0.5 * inv_cs2 * inv_cs2 * cu * cu - 0.5 * inv_cs2 * usq
-        wi = float(lattice.w[i])
-        out.append(wi * (drho + rho * shape) if zero_centred else wi * rho * (1.0 + shape))
-    return jnp.stack(out)
+    coefficients = equilibrium_coefficients(lattice, drho if zero_centred else rho, rho,
+                                            components(u))
+    return jnp.stack(expand(lattice, coefficients))

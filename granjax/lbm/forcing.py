@@ -19,9 +19,25 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from granjax.lbm.equilibrium import project
+from granjax.lbm.equilibrium import expand, tensor_pairs
 from granjax.lbm.lattice import VelocitySet
 from granjax.lbm.layout import components
+
+
+def guo_coefficients(lattice: VelocitySet, u, force, omega_plus, omega_minus) -> list:
+    """kappa with S = Psi kappa (granjax.lbm.equilibrium.basis): the odd part
+    (1 - omega-/2) F/cs2 and the even part (1 - omega+/2) [(u F + F u)/(2 cs2^2), -u.F/cs2]
+    (off-diagonal pairs u_a F_b + u_b F_a, as (c.u)(c.F) holds them)."""
+    inv_cs2 = 1.0 / lattice.cs2
+    odd = (1.0 - 0.5 * omega_minus) * inv_cs2
+    even = 1.0 - 0.5 * omega_plus
+    uf = sum(u[a] * force[a] for a in range(lattice.d))
+    out = [-even * inv_cs2 * uf]
+    out += [odd * force[a] for a in range(lattice.d)]
+    out += [even * inv_cs2 * inv_cs2 * (u[a] * force[a] if a == b
+                                        else u[a] * force[b] + u[b] * force[a])
+            for a, b in tensor_pairs(lattice.d)]
+    return out
 
 
 def guo_source(lattice: VelocitySet, u: jax.Array, force: jax.Array,
@@ -36,15 +52,6 @@ def guo_source(lattice: VelocitySet, u: jax.Array, force: jax.Array,
         force = force.reshape(force.shape + (1,) * (u.ndim - 1))
     if omega_minus is None:
         omega_minus = omega_plus
-    inv_cs2 = 1.0 / lattice.cs2
-    odd_pref = (1.0 - 0.5 * omega_minus) * inv_cs2
-    even_pref = 1.0 - 0.5 * omega_plus
-    u, force = components(u), components(force)
-    uf = sum(u[a] * force[a] for a in range(lattice.d))
-    out = []
-    for i in range(lattice.q):
-        cf = project(lattice, i, force)
-        cu = project(lattice, i, u)
-        even = inv_cs2 * inv_cs2 * cu * cf - inv_cs2 * uf
-        out.append(float(lattice.w[i]) * (odd_pref * cf + even_pref * even))
-    return jnp.stack(out)
+    coefficients = guo_coefficients(lattice, components(u), components(force), omega_plus,
+                                    omega_minus)
+    return jnp.stack(expand(lattice, coefficients))

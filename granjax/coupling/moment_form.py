@@ -1,0 +1,171 @@
+"""The partially saturated collision written through moments, for a cheap reverse pass.
+
+Every collision granjax runs in a coupled scene (BGK or TRT, Smagorinsky LES or not, Guo
+forcing, the Noble-Torczynski blend of `granjax.coupling.psm`) is, node by node,
+
+    f*_i = alpha f_i + beta f_opp(i) + sum_k Psi_ik kappa_k,         m = M f,
+
+with alpha, beta (scalars per node) and kappa (K' per node) smooth functions of a few moments
+m of f (density, momentum and, for LES, the momentum flux), of the solid fraction and solid
+velocity, and of the parameters. Psi is the static (Q, K') basis w_i [1, c_i, c_i c_i] in
+which every equilibrium and Guo source is a linear combination, so one set of coefficients
+carries them all. Why: alpha = 1 - B - (1 - B)(omega+ + omega-)/2 and
+beta = B - (1 - B)(omega+ - omega-)/2 multiply f_i and f_opp(i) in
+
+    f* = f + (1 - B)(Omega_TRT + S_Guo) + B Omega_NT,
+
+and every other term is an equilibrium or source: f^eq(rho, u), f^eq_opp(rho, u),
+f^eq(rho, u_s), S = Psi kappa-terms.
+
+The same collision written per direction (what `granjax.lbm.collision` does, and what the
+tests compare this with) has a reverse pass that XLA:CPU builds badly: each of the Q
+cotangent planes becomes its own loop that re-derives the whole node-local adjoint from ~37
+input planes (measured: 11x the forward time for the default 2D collapse). In this form
+the reverse pass is, by construction, reductions (M^T h, Psi^T g, sum_i g_i f_i,
+sum_i g_i f_opp(i)) around a per-node function of ~20 planes, and the per-direction work is
+alpha g_i + beta g_opp(i): the same shape as the forward pass.
+
+The moments the solid needs (the momentum the fluid gives it) follow from m alone:
+sum_i c_i Omega_NT,i = rho u - 2 j + rho u_s, so the particles' stencil nodes gather K
+moment planes, not Q populations.
+
+Zero-centred storage throughout (granjax.lbm.equilibrium): f holds f_i - w_i, so the density
+moment is drho = rho - 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from granjax.coupling.psm import psm_weight
+from granjax.lbm.collision import (
+    CollisionModel,
+    omega_minus_from_magic,
+    smagorinsky_tau_from_flux,
+)
+from granjax.lbm.equilibrium import equilibrium_coefficients, tensor_pairs
+from granjax.lbm.equilibrium import expand as equilibrium_expand
+from granjax.lbm.forcing import guo_coefficients
+from granjax.lbm.lattice import VelocitySet
+from granjax.lbm.layout import components
+
+
+def moment_rows(lattice: VelocitySet, with_flux: bool) -> np.ndarray:
+    """M (K, Q): rows 1, c_a and, `with_flux`, c_a c_b (a <= b): drho, j, Pi = M f."""
+    c = np.asarray(lattice.c, dtype=np.float64)
+    rows = [np.ones(lattice.q)] + [c[:, a] for a in range(lattice.d)]
+    if with_flux:
+        rows += [c[:, a] * c[:, b] for a, b in tensor_pairs(lattice.d)]
+    return np.stack(rows)
+
+
+@dataclasses.dataclass(frozen=True)
+class MomentForm:
+    """Static description of a coupled collision: lattice and collision model."""
+
+    lattice: VelocitySet
+    collision: CollisionModel
+
+
+def moments(form: MomentForm, f: jax.Array) -> jax.Array:
+    """m = M f, (K, *nodes): drho, j_a and (with LES) the raw flux Pi_ab, as signed sums."""
+    parts = components(f)
+    out = []
+    for row in moment_rows(form.lattice, form.collision.les):
+        acc = None
+        for i, sign in enumerate(row):
+            if sign == 0:
+                continue
+            term = parts[i] if sign == 1 else (-parts[i] if sign == -1 else sign * parts[i])
+            acc = term if acc is None else acc + term
+        out.append(acc)
+    return jnp.stack(out)
+
+
+def fluid_moments(form: MomentForm, m: jax.Array, tau0, smagorinsky_constant,
+                  force: jax.Array | None):
+    """(rho, u, tau) at each node from its moments: density, Guo-shifted velocity
+    (D planes) and the (with LES, local) relaxation time [lu]."""
+    lattice, d = form.lattice, form.lattice.d
+    m = components(m)
+    drho, j = m[0], m[1:1 + d]
+    rho = 1.0 + drho
+    momentum = j if force is None else [j[a] + 0.5 * force[a] for a in range(d)]
+    u = [momentum[a] / rho for a in range(d)]
+    if not form.collision.les:
+        return rho, u, tau0
+    # Pi^eq = cs2 drho delta + rho u u in zero-centred storage.
+    pi_neq = [m[1 + d + k] - (lattice.cs2 * drho if a == b else 0.0) - rho * u[a] * u[b]
+              for k, (a, b) in enumerate(tensor_pairs(d))]
+    return rho, u, smagorinsky_tau_from_flux(lattice, tau0, pi_neq, rho, smagorinsky_constant)
+
+
+def node_coefficients(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
+                      solid_velocity: jax.Array, tau0, smagorinsky_constant, magic,
+                      force: jax.Array | None):
+    """(alpha, beta, kappa) of the collision at each node: two (*nodes) planes and
+    (K', *nodes).
+
+    m: (K, *nodes) moments; solid_fraction (*nodes); solid_velocity (D, *nodes) [lu];
+    force: (D, *nodes) or None, the body-force density [lu].
+    """
+    d = form.lattice.d
+    force = None if force is None else components(force)
+    rho, u, tau = fluid_moments(form, m, tau0, smagorinsky_constant, force)
+    drho = components(m)[0]
+    omega_plus = 1.0 / tau
+    omega_minus = (omega_plus if form.collision.kind == "bgk"
+                   else omega_minus_from_magic(omega_plus, magic))
+    even_rate = 0.5 * (omega_plus + omega_minus)
+    odd_rate = 0.5 * (omega_plus - omega_minus)
+    weight = psm_weight(solid_fraction, tau)
+    fluid = 1.0 - weight
+    alpha = 1.0 - weight - fluid * even_rate
+    beta = weight - fluid * odd_rate
+    eta = equilibrium_coefficients(form.lattice, drho, rho, u)
+    # f^eq_opp(i) = Psi (P eta): the odd (first-order) coefficients change sign.
+    eta_opp = [-e if 1 <= k <= d else e for k, e in enumerate(eta)]
+    eta_solid = equilibrium_coefficients(form.lattice, drho, rho, components(solid_velocity))
+    source = (guo_coefficients(form.lattice, u, force, omega_plus, omega_minus)
+              if force is not None else [0.0] * len(eta))
+    kappa = [fluid * (even_rate * e + odd_rate * eo + s) + weight * (es - eo)
+             for e, eo, s, es in zip(eta, eta_opp, source, eta_solid, strict=True)]
+    return alpha, beta, jnp.stack(kappa)
+
+
+def expand(form: MomentForm, f: jax.Array, alpha, beta, kappa: jax.Array) -> jax.Array:
+    """f*_i = alpha f_i + beta f_opp(i) + (Psi kappa)_i, (Q, *nodes)."""
+    parts = components(f)
+    psi_kappa = equilibrium_expand(form.lattice, components(kappa))
+    return jnp.stack([alpha * parts[i] + beta * parts[int(form.lattice.opp[i])] + psi_kappa[i]
+                      for i in range(form.lattice.q)])
+
+
+def collide(form: MomentForm, f: jax.Array, solid_fraction: jax.Array,
+            solid_velocity: jax.Array, tau0, smagorinsky_constant, magic,
+            force: jax.Array | None, m: jax.Array | None = None) -> jax.Array:
+    """Post-collision populations f* (Q, *nodes) of zero-centred f, PSM blend included;
+    pass the moments `m` of f when they are already known."""
+    m = moments(form, f) if m is None else m
+    alpha, beta, kappa = node_coefficients(form, m, solid_fraction, solid_velocity, tau0,
+                                           smagorinsky_constant, magic, force)
+    return expand(form, f, alpha, beta, kappa)
+
+
+def momentum_to_solid(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
+                      solid_velocity: jax.Array, tau0, smagorinsky_constant,
+                      force: jax.Array | None) -> jax.Array:
+    """Momentum the fluid gives the solid in one collision, (*nodes, D) [lu]:
+    -B sum_i c_i Omega_NT,i = -B (rho u - 2 j + rho u_s), from the moments alone."""
+    d = form.lattice.d
+    force = None if force is None else components(force)
+    rho, u, tau = fluid_moments(form, m, tau0, smagorinsky_constant, force)
+    weight = psm_weight(solid_fraction, tau)
+    j, u_solid = components(m)[1:1 + d], components(solid_velocity)
+    return jnp.stack([-weight * (rho * u[a] - 2.0 * j[a] + rho * u_solid[a])
+                      for a in range(d)], axis=-1)
+
