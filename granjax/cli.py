@@ -69,8 +69,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
           f"{cfg.out_dir}/")
     for key, value in sweep.describe(batch).items():
         print(f"  {key:>24s} = {value}")
-    paths = sweep.run_sweep(batch, progress=not args.quiet, make_plots=not args.no_plots)
-    dry = sweep.run_dry(cfg, progress=not args.quiet, make_plots=not args.no_plots)
+    paths = sweep.run_sweep(batch, progress=not args.quiet, make_plots=not args.no_plots,
+                            resume=args.resume)
+    dry = sweep.run_dry(cfg, progress=not args.quiet, make_plots=not args.no_plots,
+                        resume=args.resume)
     if dry is not None:
         print(f"granjax: wrote {dry} (dry, run on its own)")
         paths.append(dry)
@@ -153,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     sweep.add_argument("--out", help="output folder (default: [sweep].out_dir)")
     sweep.add_argument("--fit-law", action="store_true",
                        help="coarse-grain the runs and fit the laws ([sweep].fit_law)")
+    sweep.add_argument("--resume", action="store_true",
+                       help="continue the batch from its last checkpoint")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     sweep.set_defaults(func=_cmd_sweep)

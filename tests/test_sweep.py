@@ -230,6 +230,44 @@ def test_sharded_sweep_equals_unsharded(sharded_states, unsharded_run, separate_
     _assert_close(state, unsharded_run.state, "sharded against unsharded batch")
 
 
+def test_interrupted_sweep_resumes_from_its_checkpoint(batch, separate_runs, monkeypatch):
+    """A batch checkpointed every frame and killed in its third chunk resumes from the
+    checkpoint of the second: the resumed run records the 5 frames of an uninterrupted one
+    (the first 3 read back from the file) and ends where each member run alone ends (same
+    tolerance as the batch itself, module docstring). A checkpoint written for other members
+    is refused in one line."""
+    real = sw.make_batch_advance
+
+    def crashing(sweep, *args):
+        advance, calls = real(sweep, *args), []
+
+        def once_too_often(params, state, n):
+            calls.append(n)
+            if len(calls) == 3:
+                raise KeyboardInterrupt("killed in chunk 3")
+            return advance(params, state, n)
+        return once_too_often
+
+    monkeypatch.setattr(sw, "make_batch_advance", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        sw.run_batch(batch, progress=False, checkpoint_every=1)
+    monkeypatch.setattr(sw, "make_batch_advance", real)
+    ckpt = sw.checkpoint_path(batch)
+    with io.open_results(ckpt) as fh:
+        assert int(fh.attrs["step"]) == 2 * batch.members[0].frame_every
+    run = sw.run_batch(batch, progress=False, checkpoint_every=1, resume=True)
+    lead = batch.members[0]
+    np.testing.assert_allclose(run.times, lead.time_step * lead.frame_every * np.arange(5))
+    assert all(len(v) == 5 for member in run.frames for v in member.values())
+    for k, alone in enumerate(separate_runs):
+        _assert_close(_physical(sw.member_state(run.state, k)), _physical(alone),
+                      f"resumed member {k}")
+
+    other = dataclasses.replace(batch, member_texts=[t + "#" for t in batch.member_texts])
+    with pytest.raises(ConfigError, match="different config"):
+        sw.run_batch(other, progress=False, resume=True)
+
+
 @pytest.mark.parametrize("edit, field", [
     ("viscosity = []", "[sweep].viscosity is empty"),
     ("viscosity = [0.1, -0.02]", "[sweep].viscosity [1] = -0.02 is out of range"),

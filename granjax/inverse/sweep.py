@@ -85,6 +85,8 @@ class SweepConfig:
       fit_law: run the coarse-graining and the law fits on the results afterwards.
       rve_spacing: side of the coarse-graining RVEs of the fit [m] (`granjax analyse
         --spacing`).
+      checkpoint_every: frames between checkpoints of the batch (0: never); `granjax sweep
+        --resume` continues from the last one.
     """
 
     name: str
@@ -95,6 +97,7 @@ class SweepConfig:
     dry: Path | None
     fit_law: bool
     rve_spacing: float
+    checkpoint_every: int = 10
 
     def member_name(self, k: int) -> str:
         return f"{self.name}_eta_{self.values[k]:g}_Pa_s"
@@ -105,7 +108,8 @@ def read_sweep_config(data: Mapping[str, Any], source: str = "sweep",
     """Validate a sweep document; one-line ConfigError naming the field, before any compute.
 
     `[sweep]` holds `viscosity` (list of SI values), optional `base` (an immersed-collapse
-    config, relative to `base_dir`), `name`, `out_dir`, `dry`, `fit_law`, `rve_spacing`;
+    config, relative to `base_dir`), `name`, `out_dir`, `dry`, `fit_law`, `rve_spacing`,
+    `checkpoint_every`;
     every other table of the document overrides the base's tables key by key (or is the
     whole scene without a base).
     """
@@ -131,6 +135,7 @@ def read_sweep_config(data: Mapping[str, Any], source: str = "sweep",
     dry = sec.string("dry", None)
     fit_law = sec.boolean("fit_law", False)
     spacing = sec.number("rve_spacing", 0.01, lo=0.0, lo_open=True, unit="m")
+    checkpoint_every = sec.integer("checkpoint_every", 10, lo=0)
     out_dir = sec.string("out_dir", f"out/{name}")
     sec.finish()
 
@@ -150,7 +155,8 @@ def read_sweep_config(data: Mapping[str, Any], source: str = "sweep",
         if not dry_path.is_file():
             raise sec.error("dry", f"= {dry!r}: config file not found ({dry_path})")
     return SweepConfig(name=name, source=source, values=tuple(values), scene=scene,
-                       out_dir=out_dir, dry=dry_path, fit_law=fit_law, rve_spacing=spacing)
+                       out_dir=out_dir, dry=dry_path, fit_law=fit_law, rve_spacing=spacing,
+                       checkpoint_every=checkpoint_every)
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
@@ -442,16 +448,49 @@ class BatchRun:
     wall_time: float
 
 
-def run_batch(sweep: BatchedSweep, *, progress: bool = True,
-              record_frames: bool = True) -> BatchRun:
+def checkpoint_path(sweep: BatchedSweep) -> Path:
+    """Where the batch's checkpoint lives: `<out_dir>/<name>.checkpoint.h5`."""
+    return Path(sweep.config.out_dir) / f"{sweep.config.name}.checkpoint.h5"
+
+
+def checkpoint_key(sweep: BatchedSweep) -> str:
+    """What a checkpoint must have been written for to be resumed: every member's config and
+    the padded batch on its devices (the saved leaves carry the padding)."""
+    padded = jax.tree_util.tree_leaves(sweep.params)[0].shape[0]
+    return "\n".join(sweep.member_texts) + (f"\n# batch of {padded} on "
+                                            f"{len(sweep.devices)} devices\n")
+
+
+def _flat_frames(frames: list[dict[str, list[np.ndarray]]]) -> dict[str, list[np.ndarray]]:
+    return {f"{k:03d}:{key}": items for k, member in enumerate(frames)
+            for key, items in member.items()}
+
+
+def _member_frames(flat: dict[str, list[np.ndarray]], n_members: int
+                   ) -> list[dict[str, list[np.ndarray]]]:
+    frames: list[dict[str, list[np.ndarray]]] = [{} for _ in range(n_members)]
+    for name, items in flat.items():
+        k, key = name.split(":", 1)
+        frames[int(k)][key] = list(items)
+    return frames
+
+
+def run_batch(sweep: BatchedSweep, *, progress: bool = True, record_frames: bool = True,
+              checkpoint_every: int = 0, resume: bool = False) -> BatchRun:
     """Step the batch to the end in chunks of one frame, recording every member's frames
-    (with `record_frames`; without, only the final state is kept)."""
+    (with `record_frames`; without, only the final state is kept).
+
+    Every `checkpoint_every` frames (0: never) the batch state and the frames so far go to
+    `checkpoint_path(sweep)`, atomically; `resume` continues from that file when it exists
+    (refused, in one line, if it was written for other members or another device count).
+    """
     cfg, lead = sweep.config, sweep.members[0]
     n_steps, frame_every, dt = lead.n_steps, lead.frame_every, lead.time_step
     advance = make_batch_advance(sweep)
     record = jax.jit(jax.vmap(sweep.record))
     run = BatchRun(state=sweep.state, frames=[{} for _ in range(sweep.size)], times=[],
                    wall_time=0.0)
+    ckpt, key = checkpoint_path(sweep), checkpoint_key(sweep)
 
     def append(state: Any, t: float) -> None:
         run.times.append(float(t))
@@ -463,9 +502,15 @@ def run_batch(sweep: BatchedSweep, *, progress: bool = True,
                 run.frames[k].setdefault(key, []).append(value[k])
 
     state, step_no = sweep.state, 0
-    append(state, 0.0)
+    if resume and ckpt.exists():
+        state, step_no, flat, run.times = io.load_checkpoint(ckpt, sweep.state, key)
+        state = shard_batch(state, device_mesh(sweep.devices))
+        run.frames = _member_frames(flat, sweep.size)
+    if not run.times:
+        append(state, 0.0)
     wall0 = time.perf_counter()
-    bar = tqdm(total=n_steps, unit="step", disable=not progress, dynamic_ncols=True,
+    bar = tqdm(total=n_steps, initial=step_no, unit="step", disable=not progress,
+               dynamic_ncols=True,
                desc=f"{cfg.name} ({sweep.size} members on {len(sweep.devices)} devices)")
     while step_no < n_steps:
         n = min(frame_every, n_steps - step_no)
@@ -479,6 +524,11 @@ def run_batch(sweep: BatchedSweep, *, progress: bool = True,
         state, step_no = new_state, step_no + n
         append(state, step_no * dt)
         bar.update(n)
+        chunks_done = -(-step_no // frame_every)  # counted from t = 0, resumed or not
+        if checkpoint_every and chunks_done % checkpoint_every == 0 and step_no < n_steps:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            io.save_checkpoint(ckpt, state=state, step=step_no, config_text=key,
+                               frames=_flat_frames(run.frames), times=run.times)
     bar.close()
     run.state, run.wall_time = state, time.perf_counter() - wall0
     return run
@@ -513,22 +563,29 @@ def write_members(sweep: BatchedSweep, run: BatchRun, *, make_plots: bool = True
 
 
 def run_sweep(sweep: BatchedSweep, *, progress: bool = True, make_plots: bool = True,
-              log: Callable[[str], None] = print) -> list[Path]:
-    """`run_batch` then `write_members`: the member results files, in the order of the
-    values."""
-    return write_members(sweep, run_batch(sweep, progress=progress), make_plots=make_plots,
-                         log=log)
+              resume: bool = False, log: Callable[[str], None] = print) -> list[Path]:
+    """`run_batch` (checkpointed every `[sweep].checkpoint_every` frames, resumed with
+    `resume`) then `write_members`: the member results files, in the order of the values.
+    The checkpoint is removed once every member's file is written."""
+    run = run_batch(sweep, progress=progress, checkpoint_every=sweep.config.checkpoint_every,
+                    resume=resume)
+    paths = write_members(sweep, run, make_plots=make_plots, log=log)
+    checkpoint_path(sweep).unlink(missing_ok=True)
+    return paths
 
 
-def run_dry(cfg: SweepConfig, *, progress: bool = True, make_plots: bool = True) -> Path | None:
-    """The sweep's dry collapse (no fluid, so not in the batch), as a plain run into out_dir."""
+def run_dry(cfg: SweepConfig, *, progress: bool = True, make_plots: bool = True,
+            resume: bool = False) -> Path | None:
+    """The sweep's dry collapse (no fluid, so not in the batch), as a plain run into out_dir
+    (checkpointed, and resumed with `resume`, as `granjax run`)."""
     if cfg.dry is None:
         return None
     from granjax import scenes, simulate
 
     sim, settings, text = scenes.build_from_file(cfg.dry)
     return simulate.run(sim, cfg.out_dir, config_text=text, progress=progress,
-                        checkpoint_every=settings.checkpoint_every, make_plots=make_plots)
+                        checkpoint_every=settings.checkpoint_every, resume=resume,
+                        make_plots=make_plots)
 
 
 def fit_law(paths: Sequence[str | Path], out_dir: str | Path, *, log=print,
