@@ -57,19 +57,22 @@ def _hlo_index(hlo: str) -> dict[str, tuple[str, str, int]]:
     return index
 
 
-def _thunk_times(trace_dir: str) -> collections.Counter:
-    """Total duration [us] of each XLA thunk in the newest perfetto trace under trace_dir."""
+def _thunk_times(trace_dir: str) -> tuple[collections.Counter, collections.Counter]:
+    """Total duration [us] and number of calls of each XLA thunk in the newest perfetto trace
+    under trace_dir."""
     files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True))
     with gzip.open(files[-1]) as handle:
         events = json.load(handle)
     events = events["traceEvents"] if isinstance(events, dict) else events
     totals: collections.Counter = collections.Counter()
+    calls: collections.Counter = collections.Counter()
     for event in events:
         name = event.get("name", "")
         if (event.get("ph") == "X" and not name.startswith(("$", "while"))
                 and "Execute" not in name and "Pjit" not in name):
             totals[name] += event.get("dur", 0)
-    return totals
+            calls[name] += 1
+    return totals, calls
 
 
 def main() -> None:
@@ -102,21 +105,25 @@ def main() -> None:
         trace_dir = f"{trace_root}/{label}"
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             jax.block_until_ready(fn(theta))
-        totals = _thunk_times(trace_dir)
+        totals, calls = _thunk_times(trace_dir)
         print(f"\n{label}: median {medians[label] * 1e3:.1f} ms over {args.steps} steps; "
-              f"thunk time {sum(totals.values()) / 1e3:.1f} ms (summed over threads)")
+              f"thunk time {sum(totals.values()) / 1e3:.1f} ms (summed over threads), "
+              f"{sum(calls.values())} thunk calls")
         print(f"{'ms':>8}  {'thunk':32s} {'shape':24s} {'operands':>8}  op")
         for name, micros in totals.most_common(args.top):
             op, shape, operands = index.get(name, ("?", "?", 0))
             print(f"{micros / 1e3:8.1f}  {name[:32]:32s} {shape[:24]:24s} {operands:8d}  "
                   f"{op[-60:]}")
         by_scope: collections.Counter = collections.Counter()
+        calls_by_scope: collections.Counter = collections.Counter()
         for name, micros in totals.items():
             op = index.get(name, ("", "", 0))[0]
-            by_scope[next((s for s in SCOPES if f"/{s}/" in op or f"({s})" in op),
-                          "other")] += micros
+            scope = next((s for s in SCOPES if f"/{s}/" in op or f"({s})" in op), "other")
+            by_scope[scope] += micros
+            calls_by_scope[scope] += calls[name]
         print("  by stage (named scopes): " + ", ".join(
-            f"{scope} {micros / 1e3:.1f} ms" for scope, micros in by_scope.most_common()))
+            f"{scope} {micros / 1e3:.1f} ms in {calls_by_scope[scope]} calls"
+            for scope, micros in by_scope.most_common()))
     print(f"\nreverse / forward = {medians['reverse'] / medians['forward']:.1f}")
 
 

@@ -54,3 +54,27 @@ def test_equilibrium_moments_are_euler(lat):
     assert np.allclose(shifted + w, feq, atol=1e-15)
     r0, v0 = macroscopic(lat, shifted, zero_centred=True)
     assert np.allclose(r0, rho, atol=1e-14) and np.allclose(v0, u, atol=1e-14)
+
+
+@pytest.mark.parametrize("lat", [D2Q9, D3Q19], ids=lambda lat: lat.name)
+def test_zero_filled_streaming_along_walled_axes_equals_periodic_streaming(lat):
+    """Along an axis that ends in wall layers, streaming may fill with zeros instead of
+    wrapping (granjax.lbm.stream): after bounce-back the populations are identical, bit for
+    bit, in every cell. The box is walled on every axis but the last, which stays periodic."""
+    from granjax.lbm.boundary import bounce_back, make_bounce_back
+    from granjax.lbm.stream import closed_axes, stream
+
+    grid = (9, 7) if lat.d == 2 else (7, 6, 5)
+    solid = np.zeros(grid, bool)
+    for axis in range(lat.d - 1):
+        index = [slice(None)] * lat.d
+        for end in (0, -1):
+            index[axis] = end
+            solid[tuple(index)] = True
+    closed = closed_axes(solid)
+    assert closed == (True,) * (lat.d - 1) + (False,)
+    walls = make_bounce_back(lat, solid)
+    f = jnp.asarray(np.random.default_rng(0).standard_normal((lat.q, *grid)))
+    periodic = bounce_back(lat, walls, f, stream(lat, f), zero_centred=True)
+    filled = bounce_back(lat, walls, f, stream(lat, f, closed), zero_centred=True)
+    np.testing.assert_array_equal(np.asarray(filled), np.asarray(periodic))

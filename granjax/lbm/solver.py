@@ -51,7 +51,7 @@ from granjax.lbm.equilibrium import equilibrium
 from granjax.lbm.forcing import guo_source
 from granjax.lbm.lattice import VelocitySet
 from granjax.lbm.macroscopic import macroscopic
-from granjax.lbm.stream import stream, unstream
+from granjax.lbm.stream import closed_axes, stream, unstream
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -196,9 +196,9 @@ def _streamed(static: FluidStatic, walls: BounceBack | None, params: FluidParams
               f_post: jax.Array) -> jax.Array:
     """Pull-stream the post-collision populations and apply the walls."""
     lattice = static.lattice
-    f = stream(lattice, f_post)
     if walls is None:
-        return f
+        return stream(lattice, f_post)
+    f = stream(lattice, f_post, closed_axes(walls.solid))
     wall_velocity = None
     rho = None
     if bool(walls.moving_links.any()):
