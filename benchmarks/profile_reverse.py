@@ -35,6 +35,12 @@ from granjax.inverse import get_parameter, make_forward, set_parameters
 SCOPES = ("stream", "fluid", "imprint", "hydrodynamic_force", "dem")
 
 
+def _segment(text: str) -> int | tuple[int, ...]:
+    """'25' -> 25, '50x10' -> (50, 10)."""
+    parts = tuple(int(p) for p in text.split("x"))
+    return parts[0] if len(parts) == 1 else parts
+
+
 def _median_time(fn, arg, repeats: int = 3) -> float:
     jax.block_until_ready(fn(arg))
     times = []
@@ -80,15 +86,16 @@ def main() -> None:
     ap.add_argument("config")
     ap.add_argument("--steps", type=int, default=10, help="steps of the scene's own step")
     ap.add_argument("--top", type=int, default=20, help="thunks listed per program")
-    ap.add_argument("--segment", type=int, default=None,
-                    help="nested checkpointing with this segment length (default: plain scan)")
+    ap.add_argument("--segment", default=None,
+                    help="nested checkpointing with this segment length, AxB for (A, B) "
+                         "(default: plain scan)")
     ap.add_argument("--trace-dir", default=None)
     args = ap.parse_args()
     trace_root = args.trace_dir or tempfile.mkdtemp(prefix="granjax_profile_")
 
     forward = make_forward(args.config, n_steps=args.steps, front_every=args.steps,
                            checkpoint="none" if args.segment is None else "nested",
-                           segment=args.segment)
+                           segment=None if args.segment is None else _segment(args.segment))
     names = ("friction", "viscosity") if forward.units is not None else ("friction",)
     theta = jnp.asarray([float(get_parameter(forward.params, k, units=forward.units))
                          for k in names])

@@ -166,7 +166,8 @@ def test_nested_scan_recomputes_exactly_and_stores_less():
         return jnp.sum(x**2) + jnp.sum(v**2)
 
     results, memory = [], []
-    for segment in (None, 30, (100, 12)):   # 1000 = 33 x 30 + 10 = 10 x (8 x 12 + 4)
+    # 1000 = 33 x 30 + 10 = 10 x (8 x 12 + 4) = 32 x 31 + 8 (the default with a lattice)
+    for segment in (None, 30, (100, 12), (31, 1)):
         compiled = jax.jit(jax.value_and_grad(loss), static_argnums=1).lower(
             params, segment).compile()
         results.append(compiled(params))
@@ -177,10 +178,22 @@ def test_nested_scan_recomputes_exactly_and_stores_less():
         for key in g0:
             assert float(g[key]) == pytest.approx(float(g0[key]), rel=1e-12)
     print(f"reverse-mode temporaries [B]: plain {memory[0]}, (30,) {memory[1]}, "
-          f"(100, 12) {memory[2]}")
+          f"(100, 12) {memory[2]}, (31, 1) {memory[3]}")
     # Plain stores ~1000 states of 32 kB; one level ~1000/30 + 30, two ~10 + 8 + 12.
     assert memory[1] < 0.15 * memory[0]
     assert memory[2] < memory[1]
+    assert memory[3] < 0.15 * memory[0]          # ~32 + 31 states
+
+
+def test_default_segment_checkpoints_every_step_only_with_a_lattice():
+    """The driver's default: sqrt(n) segments, with per-step checkpoints inside them for an
+    immersed scene (docs/inverse.md, gradient cost); explicit choices pass through."""
+    from granjax.inverse.driver import _check_segment
+
+    assert _check_segment(None, 10_000) == 100
+    assert _check_segment(None, 10_000, per_step=True) == (100, 1)
+    assert _check_segment(None, 1, per_step=True) == 1
+    assert _check_segment((50, 10), 10_000, per_step=True) == (50, 10)
 
 
 @pytest.mark.slow

@@ -15,7 +15,11 @@ How reverse mode stores the trajectory is an argument, as diffrax makes the adjo
   reverse mode keeps one state per segment and recomputes one segment at a time (memory ~
   n / segment states + segment steps' residuals; one extra forward pass). `segment` may
   also be a tuple (s_1, s_2, ...) of decreasing lengths for recursive checkpointing (memory
-  ~ n / s_1 + s_1 / s_2 + ... + s_k, one more forward pass per level).
+  ~ n / s_1 + s_1 / s_2 + ... + s_k, one more forward pass per level). The default is
+  round(sqrt(n)) for a dry scene and (round(sqrt(n)), 1) for an immersed one: a checkpoint
+  per step inside sqrt(n)-step segments, so reverse mode holds sqrt(n) states and one
+  step's residuals; with a lattice the extra forward pass costs less on XLA:CPU than
+  stacking a segment's residuals (measured, docs/inverse.md).
 
 The trajectory is a scan over frames of `front_every` steps; the smooth front is recorded
 at the end of each frame (`front_times`), and the deposit observables of
@@ -296,7 +300,8 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
     Args:
       doc_or_path: the collapse TOML (`Document`, parsed dict or path), as for `granjax run`.
       duration: horizon [s] (default `[run].duration`); or `n_steps` steps of `time_step`.
-      segment: checkpoint segment length(s) for "nested" (default round(sqrt(n_steps))).
+      segment: checkpoint segment length(s) for "nested" (default round(sqrt(n_steps)),
+        and (round(sqrt(n_steps)), 1) with a fluid).
       checkpoint: "none" or "nested" (module docstring).
       front_every: steps between front-history samples (default n_steps // 10).
       packing_seed: overrides `[column].packing_seed`.
@@ -359,7 +364,7 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
     if not 1 <= every <= n:
         raise ConfigError(f"front_every = {front_every} must be in [1, n_steps = {n}]")
     if checkpoint == "nested":
-        segment = _check_segment(segment, n)
+        segment = _check_segment(segment, n, per_step=fluid is not None)
     nodes = None
     if coarse_grain_spec is not None:
         upper = (cfg.tank[0], cfg.tank[1]) + tuple(cfg.tank[2:])
@@ -376,9 +381,15 @@ def make_forward(doc_or_path: Document | dict | str | Path, *, duration: float |
         coarse_grain_spec=coarse_grain_spec, coarse_grain_nodes=nodes)
 
 
-def _check_segment(segment: int | tuple[int, ...] | None, n: int) -> int | tuple[int, ...]:
+def _check_segment(segment: int | tuple[int, ...] | None, n: int, per_step: bool = False
+                   ) -> int | tuple[int, ...]:
     if segment is None:
-        return max(1, round(math.sqrt(n)))
+        outer = max(1, round(math.sqrt(n)))
+        # With a lattice, per-step checkpoints innermost: one more forward pass, but no
+        # step's ~30 residual planes are stacked over a segment (on XLA:CPU that traffic cost
+        # more than the recomputation; a DEM step's residuals are small, and there it does
+        # not pay: docs/inverse.md, gradient cost).
+        return (outer, 1) if per_step and outer > 1 else outer
     lengths = (segment,) if isinstance(segment, int) else tuple(segment)
     if not lengths or any(int(s) < 1 for s in lengths) or list(lengths) != sorted(
             lengths, reverse=True):
