@@ -50,6 +50,8 @@ from granjax.config import ConfigError
 
 # The seed paper's fitted mu_T(G_T) constants (its Eq. for mu_T).
 PAPER_MU_T = {"mu_c": 0.34, "mu_f": 0.7, "g_0": 0.054}
+# mu(I_v) refitted on the viscous-regime samples only (granjax.fit.viscous_regime).
+MU_IV_VISCOUS = "mu(I_v), ST < 1"
 # Time of the paper's field snapshots (Fig. 2c,d) [s].
 PAPER_FIELD_TIME = 0.3
 # The paper's five cases: dry and eta_f = 1e-4, 1e-3, 0.02, 0.1 Pa s (0.001 ... 1 g/(cm s)).
@@ -335,11 +337,17 @@ class LawComparison:
 
 def compare_laws(samples: RVEData, iterations: int = 300) -> LawComparison:
     """Fit mu(I), mu(I_v), mu(K) (to mu) and mu_T(G_T) (to mu_T) on the selected samples,
-    with RMS / R^2 overall and per run; and the paper's law evaluated with its constants."""
+    with RMS / R^2 overall and per run; mu(I_v) again on the viscous-regime samples alone
+    (ST = I / I_v < 1, where Boyer et al. measured it; when at least 8 are there); and the
+    paper's law evaluated with its constants."""
     data = samples.law_data()
     if data.friction.size < 8:
         raise ConfigError(f"only {data.friction.size} RVEs pass the filter: too few to fit")
     fits = fit.fit_laws(data, iterations=iterations)
+    viscous = fit.viscous_regime(data)
+    if viscous.friction.size >= 8:
+        fits[MU_IV_VISCOUS] = replace(fit.fit_law(fit.mu_iv_law(), viscous,
+                                                  iterations=iterations), law=MU_IV_VISCOUS)
     law = fit.mu_t_law()
     paper = fit.fit_law(law, data, iterations=0, init=PAPER_MU_T)
     per_run = fit.fit_law_per_group(law, data, iterations=iterations)
@@ -485,13 +493,15 @@ def make_figures(out_dir: str | Path, infos: Sequence[RunInfo], samples: RVEData
         if name not in fits:
             return None
         law = {"mu(I)": fit.mu_i_law(), "mu(I_v)": fit.mu_iv_law(),
-               "mu_T(G_T)": fit.mu_t_law()}[name]
+               MU_IV_VISCOUS: fit.mu_iv_law(), "mu_T(G_T)": fit.mu_t_law()}[name]
         params = {k: jnp.asarray(v) for k, v in fits[name].params.items()}
         return lambda x: law.predict(params, jnp.asarray(x))
 
     # Fig. 4: mu-I (all runs) and mu-I_v (immersed runs: I_v = 0 when dry).
+    # mu(I_v) drawn as fitted where it applies (viscous regime) when there were samples.
+    iv_law = MU_IV_VISCOUS if MU_IV_VISCOUS in fits else "mu(I_v)"
     for column, xlabel, law, tag in (("inertial", "$I$", "mu(I)", "fig4a_mu_I"),
-                                     ("viscous", "$I_v$", "mu(I_v)", "fig4b_mu_Iv")):
+                                     ("viscous", "$I_v$", iv_law, "fig4b_mu_Iv")):
         x = getattr(s, column)
         ok = _finite_positive(x, s.friction)
         if ok.any():

@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -320,18 +320,32 @@ def fit_laws(data: LawData, laws: tuple[Law, ...] | None = None, **kwargs) -> di
     return {law.name: fit_law(law, data, **kwargs) for law in (laws or all_laws())}
 
 
+def subset(data: LawData, mask: ArrayLike) -> LawData:
+    """The samples of `data` where `mask` is True (weights and groups kept)."""
+    m = np.asarray(mask, dtype=bool)
+    return LawData(
+        **{name: np.asarray(getattr(data, name))[m]
+           for name in ("inertial", "viscous", "g_total", "friction", "friction_total")},
+        weight=None if data.weight is None else np.asarray(data.weight)[m],
+        group=None if data.group is None else np.asarray(data.group)[m])
+
+
+def viscous_regime(data: LawData, stokes_below: float = 1.0) -> LawData:
+    """The samples in the viscous regime, the paper's ST = I / I_v below `stokes_below`
+    (dry samples, I_v = 0, have ST = inf). Boyer et al.'s mu(I_v) was measured there; on
+    inertial samples its I_v + (5/2) phi_m I_v^(1/2) terms run far above any friction."""
+    st = np.asarray(rheology.stokes_ratio(data.inertial, data.viscous))
+    return subset(data, st < stokes_below)
+
+
 def fit_law_per_group(law: Law, data: LawData, **kwargs) -> dict[int, LawFit]:
     """Fit `law` separately to each group (viscosity) of `data`."""
     groups = np.asarray(data.group if data.group is not None else np.zeros(data.friction.size))
     out = {}
     for g in np.unique(groups):
-        sel = groups == g
-        part = LawData(
-            **{name: np.asarray(getattr(data, name))[sel]
-               for name in ("inertial", "viscous", "g_total", "friction", "friction_total")},
-            weight=None if data.weight is None else np.asarray(data.weight)[sel],
-            group=groups[sel])
-        out[int(g)] = fit_law(law, part, **kwargs)
+        part = subset(data, groups == g)
+        out[int(g)] = fit_law(law, replace(part, group=groups[groups == g]),
+                              **kwargs)
     return out
 
 

@@ -119,3 +119,33 @@ def test_rve_selection_thresholds():
                                   [True, False, False, False, False, False])
     np.testing.assert_array_equal(fit.select_rves(count, phi, pressure, g, dim=3),
                                   [True, False, True, False, False, True])
+
+
+def test_mu_iv_refit_on_the_viscous_regime_recovers_boyer_where_the_all_sample_fit_fails():
+    """Viscous samples (ST = I / I_v < 1) follow mu(I_v) (Boyer et al. 2011) and inertial ones
+    (ST = 3 ... 30, dilute: I up to 30 and I_v up to 10) follow mu(I) (Jop et al. 2006), with
+    sigma = 0.01 noise. Fitted to all samples, mu(I_v) cannot follow both (its I_v terms
+    explode on the inertial ones): RMS above 0.1. On the viscous-regime samples alone
+    (`fit.viscous_regime`), the Boyer constants come back (3 % levels, 15 % scale) and the RMS
+    is the noise."""
+    rng = np.random.default_rng(3)
+    n = 400
+    iv_visc = 10 ** rng.uniform(-5, -1.5, n)
+    i_visc = iv_visc * 10 ** rng.uniform(-2, -0.5, n)          # ST in (0.01, 0.3)
+    i_inert = 10 ** rng.uniform(-1, 1.5, n)                  # dilute, fast: I up to ~30
+    iv_inert = i_inert * 10 ** -rng.uniform(0.5, 1.5, n)     # ST in (3, 30): I_v up to ~10
+    truth = {"mu_1": 0.30, "mu_2": 0.75, "i_0": 0.003}
+    mu = np.concatenate([np.asarray(rh.mu_of_iv(iv_visc, **truth)),
+                         np.asarray(rh.mu_of_i(i_inert, 0.38, 0.64, 0.28))])
+    mu = mu + 0.01 * rng.standard_normal(2 * n)
+    i, iv = np.concatenate([i_visc, i_inert]), np.concatenate([iv_visc, iv_inert])
+    data = fit.LawData(inertial=i, viscous=iv, g_total=np.asarray(rh.g_number(i, iv)),
+                       friction=mu, friction_total=mu)
+    viscous = fit.viscous_regime(data)
+    assert viscous.friction.size == n
+    everything = fit.fit_law(fit.mu_iv_law(), data, loss="l2")
+    assert everything.overall.rms > 0.1
+    regime = fit.fit_law(fit.mu_iv_law(), viscous)
+    for key, value in truth.items():
+        assert regime.params[key] == pytest.approx(value, rel=0.15 if key == "i_0" else 0.03)
+    assert regime.overall.rms == pytest.approx(0.01, rel=0.2)
