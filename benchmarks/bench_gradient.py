@@ -48,7 +48,7 @@ def _median_time(fn, *args, repeats: int) -> float:
 
 
 def _segment(text: str):
-    """'25' -> 25, '50x10' -> (50, 10)."""
+    """'25' -> 25, '50x10' -> (50, 10), '10x1' -> (10, 1)."""
     parts = tuple(int(p) for p in text.split("x"))
     return parts[0] if len(parts) == 1 else parts
 
@@ -67,10 +67,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     # "none" (a plain scan) is not in the defaults: XLA:CPU compiles its reverse pass very
     # slowly and its memory is the whole trajectory's residuals, n x (lattice + substeps).
-    ap.add_argument("--segments", default="10,25,50x10",
+    ap.add_argument("--segments", default="10,10x1,25x1,50x10",
                     help="measured-horizon segments, comma separated, AxB for (A, B), none")
-    ap.add_argument("--full-segments", default="sqrt,cbrt",
-                    help="whole-collapse segments (compiled only): sqrt, cbrt or AxB")
+    ap.add_argument("--full-segments", default="sqrt,cbrt,default",
+                    help="whole-collapse segments (compiled only): sqrt, cbrt, default "
+                         "(the driver's: sqrt x 1) or AxB")
     args = ap.parse_args()
     n = args.steps
     choices = [("none", None) if c == "none" else ("nested", _segment(c))
@@ -105,7 +106,8 @@ def main() -> None:
 
     print("\nwhole collapse (compiled, not run): memory of value_and_grad")
     named = {"sqrt": round(math.sqrt(n_full)),
-             "cbrt": (round(n_full ** (2 / 3)), round(n_full ** (1 / 3)))}
+             "cbrt": (round(n_full ** (2 / 3)), round(n_full ** (1 / 3))),
+             "default": (round(math.sqrt(n_full)), 1)}
     full_rows = []
     for text in (c for c in args.full_segments.split(",") if c):
         checkpoint, segment = "nested", named.get(text) or _segment(text)
