@@ -51,7 +51,9 @@ from granjax.config import ConfigError
 # The seed paper's fitted mu_T(G_T) constants (its Eq. for mu_T).
 PAPER_MU_T = {"mu_c": 0.34, "mu_f": 0.7, "g_0": 0.054}
 # mu(I_v) refitted on the viscous-regime samples only (granjax.fit.viscous_regime).
-MU_IV_VISCOUS = "mu(I_v), ST < 1"
+MU_IV_VISCOUS = "mu(I_v), viscous regime"
+# Fewest samples a law is fitted to.
+MIN_FIT_SAMPLES = 8
 # Time of the paper's field snapshots (Fig. 2c,d) [s].
 PAPER_FIELD_TIME = 0.3
 # The paper's five cases: dry and eta_f = 1e-4, 1e-3, 0.02, 0.1 Pa s (0.001 ... 1 g/(cm s)).
@@ -333,26 +335,27 @@ class LawComparison:
     fits: dict[str, fit.LawFit]
     paper: fit.LawFit                 # mu_T(G_T) at (0.34, 0.7, 0.054), not fitted
     mu_t_per_run: dict[int, fit.LawFit]
+    viscous_samples: int = 0          # samples in fit.viscous_regime (mu(I_v) refit if >= 8)
 
 
 def compare_laws(samples: RVEData, iterations: int = 300) -> LawComparison:
     """Fit mu(I), mu(I_v), mu(K) (to mu) and mu_T(G_T) (to mu_T) on the selected samples,
     with RMS / R^2 overall and per run; mu(I_v) again on the viscous-regime samples alone
-    (ST = I / I_v < 1, where Boyer et al. measured it; when at least 8 are there); and the
-    paper's law evaluated with its constants."""
+    (`fit.viscous_regime`: ST < 1 and I_v < 0.1, where Boyer et al. measured it; when at
+    least MIN_FIT_SAMPLES are there); and the paper's law evaluated with its constants."""
     data = samples.law_data()
-    if data.friction.size < 8:
+    if data.friction.size < MIN_FIT_SAMPLES:
         raise ConfigError(f"only {data.friction.size} RVEs pass the filter: too few to fit")
     fits = fit.fit_laws(data, iterations=iterations)
     viscous = fit.viscous_regime(data)
-    if viscous.friction.size >= 8:
+    if viscous.friction.size >= MIN_FIT_SAMPLES:
         fits[MU_IV_VISCOUS] = replace(fit.fit_law(fit.mu_iv_law(), viscous,
                                                   iterations=iterations), law=MU_IV_VISCOUS)
     law = fit.mu_t_law()
     paper = fit.fit_law(law, data, iterations=0, init=PAPER_MU_T)
     per_run = fit.fit_law_per_group(law, data, iterations=iterations)
     return LawComparison(fits=fits, paper=replace(paper, law="mu_T(G_T), paper constants"),
-                         mu_t_per_run=per_run)
+                         mu_t_per_run=per_run, viscous_samples=int(viscous.friction.size))
 
 
 def _params_text(params: Mapping[str, float]) -> str:
@@ -388,6 +391,11 @@ def fits_markdown(comparison: LawComparison, infos: Sequence[RunInfo]) -> str:
     if viscosities == {0.0}:
         lines[-3:-3] = ["Dry runs only: I_v = 0, so mu(I_v) reduces to a constant and "
                         "mu(K) to mu(I).", ""]
+    if MU_IV_VISCOUS not in comparison.fits:
+        lines[-3:-3] = [f"mu(I_v) on the viscous regime alone (ST = I/I_v < 1, I_v < 0.1): "
+                        f"{comparison.viscous_samples} samples, fewer than {MIN_FIT_SAMPLES}, "
+                        "not fitted; the all-sample mu(I_v) below is outside the law's "
+                        "regime.", ""]
     for f in list(comparison.fits.values()) + [comparison.paper]:
         lines.append(f"| {f.law} | {_params_text(f.params)} | all | {f.overall.n} "
                      f"| {f.overall.rms:.4f} | {f.overall.r2:.3f} |")

@@ -330,12 +330,15 @@ def subset(data: LawData, mask: ArrayLike) -> LawData:
         group=None if data.group is None else np.asarray(data.group)[m])
 
 
-def viscous_regime(data: LawData, stokes_below: float = 1.0) -> LawData:
-    """The samples in the viscous regime, the paper's ST = I / I_v below `stokes_below`
-    (dry samples, I_v = 0, have ST = inf). Boyer et al.'s mu(I_v) was measured there; on
-    inertial samples its I_v + (5/2) phi_m I_v^(1/2) terms run far above any friction."""
+def viscous_regime(data: LawData, stokes_below: float = 1.0, viscous_below: float = 0.1
+                   ) -> LawData:
+    """The samples in the viscous regime where Boyer et al. measured mu(I_v): the paper's
+    ST = I / I_v below `stokes_below` (dry samples, I_v = 0, have ST = inf) and I_v below
+    `viscous_below` (their data reach ~0.1). On inertial samples, and on nearly unloaded
+    RVEs whose I and I_v both run to 1e3 and beyond, the law's I_v + (5/2) phi_m I_v^(1/2)
+    terms run far above any friction."""
     st = np.asarray(rheology.stokes_ratio(data.inertial, data.viscous))
-    return subset(data, st < stokes_below)
+    return subset(data, (st < stokes_below) & (np.asarray(data.viscous) < viscous_below))
 
 
 def fit_law_per_group(law: Law, data: LawData, **kwargs) -> dict[int, LawFit]:
