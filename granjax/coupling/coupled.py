@@ -5,8 +5,9 @@ Order of operations (the MECHSYS checklist, Galindo-Torres 2013):
 1. imprint the particles on the lattice: per-node solid fraction gamma and solid velocity
    v + omega x r from each particle's footprint (`granjax.coupling.footprint`);
 2. collide: the fluid collision increment (BGK, TRT or Smagorinsky LES, Guo forcing) blended
-   with the Noble-Torczynski solid collision by B(gamma, tau_local) (`granjax.coupling.psm`);
-   the momentum the fluid loses to the solid is the hydrodynamic force and torque;
+   with the Noble-Torczynski solid collision by B(gamma, tau_local) (`granjax.coupling.psm`),
+   computed through the moments (`granjax.coupling.moment_form`); the momentum the fluid
+   loses to the solid is the hydrodynamic force and torque;
 3. stream and bounce back off the tank walls (done first in the code: the state holds
    post-collision populations, stream-then-collide as in `granjax.lbm.solver`);
 4. move the particles: n DEM substeps of dt_LBM / n with the hydrodynamic force held.

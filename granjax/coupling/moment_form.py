@@ -3,29 +3,27 @@
 Every collision granjax runs in a coupled scene (BGK or TRT, Smagorinsky LES or not, Guo
 forcing, the Noble-Torczynski blend of `granjax.coupling.psm`) is, node by node,
 
-    f*_i = alpha f_i + beta f_opp(i) + sum_k Psi_ik kappa_k,         m = M f,
+    f*_i = alpha f_i + beta f_opp(i) + sum_k Psi_ik kappa_k,         m = M f.
 
-with alpha, beta (scalars per node) and kappa (K' per node) smooth functions of a few moments
-m of f (density, momentum and, for LES, the momentum flux), of the solid fraction and solid
-velocity, and of the parameters. Psi is the static (Q, K') basis w_i [1, c_i, c_i c_i] in
-which every equilibrium and Guo source is a linear combination, so one set of coefficients
-carries them all. Why: alpha = 1 - B - (1 - B)(omega+ + omega-)/2 and
-beta = B - (1 - B)(omega+ - omega-)/2 multiply f_i and f_opp(i) in
+Expanding f* = f + (1 - B)(Omega_TRT + S_Guo) + B Omega_NT, the populations themselves
+appear only as f_i, with alpha = 1 - B - (1 - B)(omega+ + omega-)/2, and as f_opp(i), with
+beta = B - (1 - B)(omega+ - omega-)/2; everything else is an equilibrium (f^eq(rho, u), its
+mirror f^eq_opp(i), f^eq(rho, u_s)) or the Guo source, all linear combinations of the static
+basis Psi (Q, K') = w_i [1, c_i, c_i c_i] (`granjax.lbm.equilibrium.basis`). So alpha, beta
+and the K' coefficients kappa are smooth functions of a few moments m of f (density,
+momentum and, for LES, the raw momentum flux), of the solid fraction and velocity and of
+the parameters.
 
-    f* = f + (1 - B)(Omega_TRT + S_Guo) + B Omega_NT,
+The same collision written per direction (`granjax.lbm.collision` and `psm_collide`, which
+the tests compare this with) has a reverse pass XLA:CPU builds badly: each of the Q
+cotangent planes becomes its own loop that re-derives the node-local adjoint from ~37 input
+planes. In this form the reverse pass is reductions (Psi^T g, sum_i g_i f_i,
+sum_i g_i f_opp(i), M^T h) around a per-node function of ~20 planes, and the per-direction
+work is alpha g_i + beta g_opp(i), the shape of the forward pass. Measured on the default
+2D grid (467 x 247, TRT + LES + forcing + PSM, collide and stream): forward 4.2 -> 2.3-2.8
+ms, value_and_grad 49 -> 9 ms (docs/inverse.md, gradient cost).
 
-and every other term is an equilibrium or source: f^eq(rho, u), f^eq_opp(rho, u),
-f^eq(rho, u_s), S = Psi kappa-terms.
-
-The same collision written per direction (what `granjax.lbm.collision` does, and what the
-tests compare this with) has a reverse pass that XLA:CPU builds badly: each of the Q
-cotangent planes becomes its own loop that re-derives the whole node-local adjoint from ~37
-input planes (measured: 11x the forward time for the default 2D collapse). In this form
-the reverse pass is, by construction, reductions (M^T h, Psi^T g, sum_i g_i f_i,
-sum_i g_i f_opp(i)) around a per-node function of ~20 planes, and the per-direction work is
-alpha g_i + beta g_opp(i): the same shape as the forward pass.
-
-The moments the solid needs (the momentum the fluid gives it) follow from m alone:
+The momentum the fluid gives the solid follows from m alone,
 sum_i c_i Omega_NT,i = rho u - 2 j + rho u_s, so the particles' stencil nodes gather K
 moment planes, not Q populations.
 

@@ -17,6 +17,11 @@ A node covered by several particles gets the total solid fraction (capped at one
 fraction-weighted mean surface velocity v + omega x r; the exchanged momentum is shared
 back among the particles in proportion to their fractions, so no momentum is counted twice.
 All quantities here are lattice units [lu] on flattened node arrays (Q, n_nodes).
+
+`solid_collision`, `psm_collide` and `momentum_to_solid` are the method written per
+direction, as the papers write it: the reference definition. The coupled step runs the same
+collision through moments (`granjax.coupling.moment_form`, equal to these to rounding,
+tested), whose reverse pass is several times cheaper.
 """
 
 from __future__ import annotations
