@@ -1,6 +1,7 @@
-"""The coupled collision written through moments equals the per-direction operators.
+"""The collision written through moments equals the per-direction operators.
 
-`granjax.coupling.moment_form` rewrites the partially saturated collision (BGK or TRT, with
+`granjax.lbm.moment_form` rewrites the collision, with and without the partially saturated
+blend (BGK or TRT, with
 or without Smagorinsky LES and a Guo body force, blended with the Noble-Torczynski solid
 collision) as f* = alpha f + beta f_opp + Psi kappa(m), and the solid's momentum as a function
 of the moments alone. It is an algebraic identity, so in float64 the post-collision
@@ -17,8 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from granjax.coupling import moment_form
-from granjax.coupling.psm import momentum_to_solid, psm_collide, psm_weight
+from granjax.coupling.psm import (
+    momentum_to_solid,
+    momentum_to_solid_from_moments,
+    psm_collide,
+    psm_weight,
+)
+from granjax.lbm import moment_form
 from granjax.lbm.collision import (
     CollisionModel,
     collision_increment,
@@ -76,10 +82,12 @@ def _through_moments(lattice, model, forced):
         body = p["force"].reshape((-1,) + (1,) * lattice.d) if forced else None
         tau0 = tau_from_viscosity(lattice, p["viscosity"])
         m = moment_form.moments(form, f)
-        post = moment_form.collide(form, f, gamma, u_solid, tau0, p["smagorinsky"],
-                                   p["magic"], body, m=m)
-        return post, moment_form.momentum_to_solid(form, m, gamma, u_solid, tau0,
-                                                   p["smagorinsky"], body)
+        solid = moment_form.SolidBlend(velocity=u_solid,
+                                       weight=lambda tau: psm_weight(gamma, tau))
+        post = moment_form.collide(form, f, tau0, p["smagorinsky"], p["magic"], body,
+                                   solid=solid, m=m)
+        return post, momentum_to_solid_from_moments(form, m, gamma, u_solid, tau0,
+                                                    p["smagorinsky"], body)
     return collide
 
 
@@ -115,3 +123,41 @@ def test_moment_form_collision_and_gradients_equal_per_direction_operators(name,
         for a, b in zip(jax.tree.leaves(grads_ref), jax.tree.leaves(grads), strict=True):
             scale = float(jnp.max(jnp.abs(a))) + 1e-300
             assert float(jnp.max(jnp.abs(a - b))) <= 1e-11 * scale
+
+
+@pytest.mark.parametrize("name,kind,les,forced", CASES)
+def test_moment_form_without_solid_equals_the_fluid_collision(name, kind, les, forced):
+    """No solid blend: f* = f + Omega + S_Guo of `granjax.lbm.collision` and `forcing`, in
+    value and gradient (float64, 1e-12 relative), as the fluid-only solver uses it."""
+    with jax.enable_x64(True):
+        lattice = get_lattice(name)
+        model = CollisionModel(kind, les)
+        f, _, _, p = _inputs(lattice)
+        p = jax.tree.map(lambda x: x.astype(jnp.float64), p)
+        form = moment_form.MomentForm(lattice, model)
+
+        def per_direction(f, p):
+            body = p["force"].reshape((-1,) + (1,) * lattice.d) if forced else None
+            rho, u = macroscopic(lattice, f, body, zero_centred=True)
+            feq = equilibrium(lattice, rho, u, zero_centred=True, drho=jnp.sum(f, axis=0))
+            rates = relaxation_rates(model, lattice,
+                                     tau_from_viscosity(lattice, p["viscosity"]), f, feq, rho,
+                                     p["smagorinsky"], p["magic"])
+            out = f + collision_increment(model, lattice, f, feq, rates)
+            if forced:
+                out = out + guo_source(lattice, u, body, rates.plus, rates.minus)
+            return out
+
+        def through_moments(f, p):
+            body = p["force"].reshape((-1,) + (1,) * lattice.d) if forced else None
+            return moment_form.collide(form, f, tau_from_viscosity(lattice, p["viscosity"]),
+                                       p["smagorinsky"], p["magic"], body)
+
+        a, b = per_direction(f, p), through_moments(f, p)
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * float(jnp.max(abs(a))))
+        weights = jnp.asarray(np.random.default_rng(2).standard_normal(f.shape))
+        grads = [jax.grad(lambda f, p, fn=fn: jnp.sum(weights * fn(f, p)), argnums=(0, 1))(f, p)
+                 for fn in (per_direction, through_moments)]
+        for x, y in zip(*(jax.tree.leaves(g) for g in grads), strict=True):
+            assert float(jnp.max(jnp.abs(x - y))) <= 1e-11 * (float(jnp.max(jnp.abs(x)))
+                                                              + 1e-300)

@@ -6,7 +6,7 @@ Order of operations (the MECHSYS checklist, Galindo-Torres 2013):
    v + omega x r from each particle's footprint (`granjax.coupling.footprint`);
 2. collide: the fluid collision increment (BGK, TRT or Smagorinsky LES, Guo forcing) blended
    with the Noble-Torczynski solid collision by B(gamma, tau_local) (`granjax.coupling.psm`),
-   computed through the moments (`granjax.coupling.moment_form`); the momentum the fluid
+   computed through the moments (`granjax.lbm.moment_form`); the momentum the fluid
    loses to the solid is the hydrodynamic force and torque;
 3. stream and bounce back off the tank walls (done first in the code: the state holds
    post-collision populations, stream-then-collide as in `granjax.lbm.solver`);
@@ -31,6 +31,7 @@ contact parameters live in `CoupledParams`, traced.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
@@ -39,11 +40,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from granjax.coupling.footprint import footprint, solid_fraction_field, stencil_width
-from granjax.coupling.moment_form import MomentForm, collide, moments, momentum_to_solid
-from granjax.coupling.psm import particle_force_torque, solid_velocity_field
+from granjax.coupling.psm import (
+    momentum_to_solid_from_moments,
+    particle_force_torque,
+    psm_weight,
+    solid_velocity_field,
+)
 from granjax.dem.model import DEMParams, DEMState, DEMStatic, make_dem
 from granjax.dem.particles import particle_volume
 from granjax.lbm.collision import tau_from_viscosity
+from granjax.lbm.moment_form import MomentForm, SolidBlend, collide, moments
 from granjax.lbm.solver import (
     FluidParams,
     FluidState,
@@ -200,7 +206,7 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         and the momentum given to the solid at the particles' stencil nodes.
 
         Stream-then-collide, as `granjax.lbm.solver` (measured 2x faster on CPU). The
-        collision goes through the moments (`granjax.coupling.moment_form`), whose reverse
+        collision goes through the moments (`granjax.lbm.moment_form`), whose reverse
         pass XLA:CPU builds 5x faster than that of the per-direction operators; the solid's
         momentum needs only the moments, gathered at the stencil nodes (K planes, not Q).
         """
@@ -210,11 +216,13 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         tau0 = tau_from_viscosity(lattice, params.fluid.viscosity.astype(dtype))
         smagorinsky = params.fluid.smagorinsky_constant.astype(dtype)
         m = moments(form, f)
-        f_post = collide(form, f, gamma.reshape(grid), u_solid.reshape((dim, *grid)), tau0,
-                         smagorinsky, params.fluid.magic.astype(dtype),
-                         None if body is None else body.reshape((dim,) + (1,) * dim), m=m)
+        solid = SolidBlend(velocity=u_solid.reshape((dim, *grid)),
+                           weight=functools.partial(psm_weight, gamma.reshape(grid)))
+        f_post = collide(form, f, tau0, smagorinsky, params.fluid.magic.astype(dtype),
+                         None if body is None else body.reshape((dim,) + (1,) * dim),
+                         solid=solid, m=m)
         m_nodes = m.reshape(m.shape[0], -1)[:, fp.node]                          # (K, N, S)
-        stencil_momentum = momentum_to_solid(
+        stencil_momentum = momentum_to_solid_from_moments(
             form, m_nodes, gamma[fp.node], u_solid[:, fp.node], tau0, smagorinsky,
             None if body is None else body.reshape(dim, 1, 1))
         return f_post, stencil_momentum

@@ -20,8 +20,11 @@ All quantities here are lattice units [lu] on flattened node arrays (Q, n_nodes)
 
 `solid_collision`, `psm_collide` and `momentum_to_solid` are the method written per
 direction, as the papers write it: the reference definition. The coupled step runs the same
-collision through moments (`granjax.coupling.moment_form`, equal to these to rounding,
-tested), whose reverse pass is several times cheaper.
+collision through moments (`granjax.lbm.moment_form` with a `SolidBlend` of `psm_weight`,
+equal to these to rounding, tested), whose reverse pass is several times cheaper, and takes
+the solid's momentum from the moments alone (`momentum_to_solid_from_moments`:
+sum_i c_i Omega_NT,i = rho u - 2 j + rho u_s), so the particles' stencil nodes gather K
+moment planes, not Q populations.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import numpy as np
 from granjax.coupling.footprint import Footprint
 from granjax.dem.particles import omega_cross
 from granjax.lbm.layout import components
+from granjax.lbm.moment_form import MomentForm, fluid_moments
 
 
 def psm_weight(solid_fraction: jax.Array, tau: jax.Array) -> jax.Array:
@@ -135,3 +139,17 @@ def psm_collide(f: jax.Array, omega_fluid: jax.Array, weight: jax.Array, rho: ja
     omega_solid = solid_collision(f, feq_fluid, feq_solid, opposite)
     f_post = f + (1.0 - weight) * omega_fluid + weight * omega_solid
     return f_post, omega_solid
+
+
+def momentum_to_solid_from_moments(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
+                                   solid_velocity: jax.Array, tau0, smagorinsky_constant,
+                                   force: jax.Array | None) -> jax.Array:
+    """`momentum_to_solid` from the moments m (K, *nodes) alone, (*nodes, D) [lu]:
+    -B sum_i c_i Omega_NT,i = -B (rho u - 2 j + rho u_s)."""
+    d = form.lattice.d
+    force = None if force is None else components(force)
+    rho, u, tau = fluid_moments(form, m, tau0, smagorinsky_constant, force)
+    weight = psm_weight(solid_fraction, tau)
+    j, u_solid = components(m)[1:1 + d], components(solid_velocity)
+    return jnp.stack([-weight * (rho * u[a] - 2.0 * j[a] + rho * u_solid[a])
+                      for a in range(d)], axis=-1)

@@ -41,7 +41,7 @@ def basis(lattice: VelocitySet) -> np.ndarray:
 
     The equilibrium and the Guo source are both Psi kappa for per-node coefficients kappa
     (K' = 1 + D + D(D+1)/2), which is how the coupled collision's reverse pass stays cheap
-    (granjax.coupling.moment_form).
+    (granjax.lbm.moment_form).
     """
     c = np.asarray(lattice.c, dtype=np.float64)
     w = np.asarray(lattice.w, dtype=np.float64)

@@ -14,6 +14,11 @@ One step, stream-then-collide, with `f*` the post-collision populations held in 
     rates    = relaxation_rates(...)                  (local with Smagorinsky LES)
     f*       = f + Omega(f, f^eq) + S_Guo(u, F)       (collision, forcing)
 
+The collision is evaluated in its moment form (`granjax.lbm.moment_form`: the same algebra
+as `granjax.lbm.collision` and `granjax.lbm.forcing`, which define it per direction and
+which the tests compare it with), f* = alpha f + beta f_opp + Psi kappa(rho, u, Pi): faster
+forward on CPU and a far cheaper reverse pass.
+
 Streaming first makes XLA read each shifted population once per step in the fusions that
 compute the moments and the collision; collide-then-stream was measured 2x slower on CPU
 (the rolled post-collision arrays were re-materialised per output population). The coupled
@@ -43,14 +48,12 @@ from granjax.lbm.boundary import BounceBack, bounce_back, make_bounce_back
 from granjax.lbm.collision import (
     MAGIC_POISEUILLE,
     CollisionModel,
-    collision_increment,
-    relaxation_rates,
     tau_from_viscosity,
 )
 from granjax.lbm.equilibrium import equilibrium
-from granjax.lbm.forcing import guo_source
 from granjax.lbm.lattice import VelocitySet
 from granjax.lbm.macroscopic import macroscopic
+from granjax.lbm.moment_form import MomentForm, collide
 from granjax.lbm.stream import closed_axes, stream, unstream
 
 
@@ -165,6 +168,7 @@ def make_fluid(static: FluidStatic) -> tuple[Callable, Callable]:
     lattice = static.lattice
     dtype = jnp.dtype(static.dtype)
     walls = make_walls(static)
+    form = MomentForm(lattice, static.collision)
 
     def init(params: FluidParams, rho: jax.Array | None = None,
              u: jax.Array | None = None) -> FluidState:
@@ -178,16 +182,11 @@ def make_fluid(static: FluidStatic) -> tuple[Callable, Callable]:
              force: jax.Array | None = None) -> FluidState:
         f = _streamed(static, walls, params, state.f)
         total_force = _total_force(static, params, force, dtype)
-        rho, u = macroscopic(lattice, f, total_force, zero_centred=True)
-        feq = equilibrium(lattice, rho, u, zero_centred=True, drho=jnp.sum(f, axis=0))
+        if total_force is not None and total_force.ndim == 1:
+            total_force = total_force.reshape(total_force.shape + (1,) * lattice.d)
         tau = tau_from_viscosity(lattice, params.viscosity.astype(dtype))
-        rates = relaxation_rates(static.collision, lattice, tau, f, feq, rho,
-                                 params.smagorinsky_constant.astype(dtype),
-                                 params.magic.astype(dtype))
-        f_post = f + collision_increment(static.collision, lattice, f, feq, rates)
-        if total_force is not None:
-            f_post = f_post + guo_source(lattice, u, total_force, rates.plus, rates.minus)
-        return FluidState(f=f_post)
+        return FluidState(f=collide(form, f, tau, params.smagorinsky_constant.astype(dtype),
+                                    params.magic.astype(dtype), total_force))
 
     return init, step
 

@@ -1,7 +1,7 @@
-"""The partially saturated collision written through moments, for a cheap reverse pass.
+"""The collision written through moments, for a cheap reverse pass (and a cheaper forward).
 
-Every collision granjax runs in a coupled scene (BGK or TRT, Smagorinsky LES or not, Guo
-forcing, the Noble-Torczynski blend of `granjax.coupling.psm`) is, node by node,
+Every collision granjax runs (BGK or TRT, Smagorinsky LES or not, Guo forcing and, in a
+coupled scene, the Noble-Torczynski blend of `granjax.coupling.psm`) is, node by node,
 
     f*_i = alpha f_i + beta f_opp(i) + sum_k Psi_ik kappa_k,         m = M f.
 
@@ -14,18 +14,19 @@ and the K' coefficients kappa are smooth functions of a few moments m of f (dens
 momentum and, for LES, the raw momentum flux), of the solid fraction and velocity and of
 the parameters.
 
-The same collision written per direction (`granjax.lbm.collision` and `psm_collide`, which
-the tests compare this with) has a reverse pass XLA:CPU builds badly: each of the Q
-cotangent planes becomes its own loop that re-derives the node-local adjoint from ~37 input
-planes. In this form the reverse pass is reductions (Psi^T g, sum_i g_i f_i,
-sum_i g_i f_opp(i), M^T h) around a per-node function of ~20 planes, and the per-direction
-work is alpha g_i + beta g_opp(i), the shape of the forward pass. Measured on the default
-2D grid (467 x 247, TRT + LES + forcing + PSM, collide and stream): forward 4.2 -> 2.3-2.8
-ms, value_and_grad 49 -> 9 ms (docs/inverse.md, gradient cost).
+The same collision written per direction (`granjax.lbm.collision`, `granjax.lbm.forcing`
+and `granjax.coupling.psm.psm_collide`, which the tests compare this with) has a reverse
+pass XLA:CPU builds badly: each of the Q cotangent planes becomes its own loop that
+re-derives the node-local adjoint from ~37 input planes. In this form the reverse pass is
+reductions (Psi^T g, sum_i g_i f_i, sum_i g_i f_opp(i), M^T h) around a per-node function
+of ~20 planes, and the per-direction work is alpha g_i + beta g_opp(i), the shape of the
+forward pass. Measured on the default 2D grid (467 x 247, TRT + LES + forcing + PSM,
+collide and stream): forward 4.2 -> 2.3-2.8 ms, value_and_grad 49 -> 9 ms
+(docs/inverse.md, gradient cost).
 
-The momentum the fluid gives the solid follows from m alone,
-sum_i c_i Omega_NT,i = rho u - 2 j + rho u_s, so the particles' stencil nodes gather K
-moment planes, not Q populations.
+The solid blend enters as a `SolidBlend`: the solid velocity and B as a function of the
+local tau (the coupling passes its `psm_weight`), so this module knows the algebra of the
+blend but not the Noble-Torczynski weighting. Without one, B = 0: the plain fluid step.
 
 Zero-centred storage throughout (granjax.lbm.equilibrium): f holds f_i - w_i, so the density
 moment is drho = rho - 1.
@@ -34,12 +35,13 @@ moment is drho = rho - 1.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.coupling.psm import psm_weight
 from granjax.lbm.collision import (
     CollisionModel,
     omega_minus_from_magic,
@@ -59,6 +61,14 @@ def moment_rows(lattice: VelocitySet, with_flux: bool) -> np.ndarray:
     if with_flux:
         rows += [c[:, a] * c[:, b] for a, b in tensor_pairs(lattice.d)]
     return np.stack(rows)
+
+
+class SolidBlend(NamedTuple):
+    """A partially saturated node's solid: velocity u_s (D, *nodes) [lu] and the blend weight
+    B as a function of the local relaxation time (B(tau) in [0, 1])."""
+
+    velocity: jax.Array
+    weight: Callable[[jax.Array], jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,14 +112,13 @@ def fluid_moments(form: MomentForm, m: jax.Array, tau0, smagorinsky_constant,
     return rho, u, smagorinsky_tau_from_flux(lattice, tau0, pi_neq, rho, smagorinsky_constant)
 
 
-def node_coefficients(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
-                      solid_velocity: jax.Array, tau0, smagorinsky_constant, magic,
-                      force: jax.Array | None):
+def node_coefficients(form: MomentForm, m: jax.Array, tau0, smagorinsky_constant, magic,
+                      force: jax.Array | None, solid: SolidBlend | None = None):
     """(alpha, beta, kappa) of the collision at each node: two (*nodes) planes and
     (K', *nodes).
 
-    m: (K, *nodes) moments; solid_fraction (*nodes); solid_velocity (D, *nodes) [lu];
-    force: (D, *nodes) or None, the body-force density [lu].
+    m: (K, *nodes) moments; force: (D, *nodes) or (D, 1, ...) or None, the body-force density
+    [lu]; solid: the Noble-Torczynski blend, or None (B = 0).
     """
     d = form.lattice.d
     force = None if force is None else components(force)
@@ -120,18 +129,22 @@ def node_coefficients(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
                    else omega_minus_from_magic(omega_plus, magic))
     even_rate = 0.5 * (omega_plus + omega_minus)
     odd_rate = 0.5 * (omega_plus - omega_minus)
-    weight = psm_weight(solid_fraction, tau)
-    fluid = 1.0 - weight
-    alpha = 1.0 - weight - fluid * even_rate
-    beta = weight - fluid * odd_rate
     eta = equilibrium_coefficients(form.lattice, drho, rho, u)
     # f^eq_opp(i) = Psi (P eta): the odd (first-order) coefficients change sign.
     eta_opp = [-e if 1 <= k <= d else e for k, e in enumerate(eta)]
-    eta_solid = equilibrium_coefficients(form.lattice, drho, rho, components(solid_velocity))
     source = (guo_coefficients(form.lattice, u, force, omega_plus, omega_minus)
               if force is not None else [0.0] * len(eta))
-    kappa = [fluid * (even_rate * e + odd_rate * eo + s) + weight * (es - eo)
-             for e, eo, s, es in zip(eta, eta_opp, source, eta_solid, strict=True)]
+    fluid_kappa = [even_rate * e + odd_rate * eo + s
+                   for e, eo, s in zip(eta, eta_opp, source, strict=True)]
+    if solid is None:
+        return 1.0 - even_rate, -odd_rate, jnp.stack(fluid_kappa)
+    weight = solid.weight(tau)
+    fluid = 1.0 - weight
+    alpha = 1.0 - weight - fluid * even_rate
+    beta = weight - fluid * odd_rate
+    eta_solid = equilibrium_coefficients(form.lattice, drho, rho, components(solid.velocity))
+    kappa = [fluid * k + weight * (es - eo)
+             for k, eo, es in zip(fluid_kappa, eta_opp, eta_solid, strict=True)]
     return alpha, beta, jnp.stack(kappa)
 
 
@@ -143,27 +156,12 @@ def expand(form: MomentForm, f: jax.Array, alpha, beta, kappa: jax.Array) -> jax
                       for i in range(form.lattice.q)])
 
 
-def collide(form: MomentForm, f: jax.Array, solid_fraction: jax.Array,
-            solid_velocity: jax.Array, tau0, smagorinsky_constant, magic,
-            force: jax.Array | None, m: jax.Array | None = None) -> jax.Array:
-    """Post-collision populations f* (Q, *nodes) of zero-centred f, PSM blend included;
-    pass the moments `m` of f when they are already known."""
+def collide(form: MomentForm, f: jax.Array, tau0, smagorinsky_constant, magic,
+            force: jax.Array | None, solid: SolidBlend | None = None,
+            m: jax.Array | None = None) -> jax.Array:
+    """Post-collision populations f* (Q, *nodes) of zero-centred f, with the solid blend if
+    given; pass the moments `m` of f when they are already known."""
     m = moments(form, f) if m is None else m
-    alpha, beta, kappa = node_coefficients(form, m, solid_fraction, solid_velocity, tau0,
-                                           smagorinsky_constant, magic, force)
+    alpha, beta, kappa = node_coefficients(form, m, tau0, smagorinsky_constant, magic, force,
+                                           solid)
     return expand(form, f, alpha, beta, kappa)
-
-
-def momentum_to_solid(form: MomentForm, m: jax.Array, solid_fraction: jax.Array,
-                      solid_velocity: jax.Array, tau0, smagorinsky_constant,
-                      force: jax.Array | None) -> jax.Array:
-    """Momentum the fluid gives the solid in one collision, (*nodes, D) [lu]:
-    -B sum_i c_i Omega_NT,i = -B (rho u - 2 j + rho u_s), from the moments alone."""
-    d = form.lattice.d
-    force = None if force is None else components(force)
-    rho, u, tau = fluid_moments(form, m, tau0, smagorinsky_constant, force)
-    weight = psm_weight(solid_fraction, tau)
-    j, u_solid = components(m)[1:1 + d], components(solid_velocity)
-    return jnp.stack([-weight * (rho * u[a] - 2.0 * j[a] + rho * u_solid[a])
-                      for a in range(d)], axis=-1)
-
