@@ -335,7 +335,7 @@ class LawComparison:
     fits: dict[str, fit.LawFit]
     paper: fit.LawFit                 # mu_T(G_T) at (0.34, 0.7, 0.054), not fitted
     mu_t_per_run: dict[int, fit.LawFit]
-    viscous_samples: int = 0          # samples in fit.viscous_regime (mu(I_v) refit if >= 8)
+    viscous_samples: int = 0          # samples in fit.viscous_regime (refit if enough)
 
 
 def compare_laws(samples: RVEData, iterations: int = 300) -> LawComparison:
@@ -392,7 +392,8 @@ def fits_markdown(comparison: LawComparison, infos: Sequence[RunInfo]) -> str:
         lines[-3:-3] = ["Dry runs only: I_v = 0, so mu(I_v) reduces to a constant and "
                         "mu(K) to mu(I).", ""]
     if MU_IV_VISCOUS not in comparison.fits:
-        lines[-3:-3] = [f"mu(I_v) on the viscous regime alone (ST = I/I_v < 1, I_v < 0.1): "
+        lines[-3:-3] = [f"mu(I_v) on the viscous regime alone (ST = I/I_v < "
+                        f"{fit.VISCOUS_STOKES_MAX:g}, I_v < {fit.VISCOUS_NUMBER_MAX:g}): "
                         f"{comparison.viscous_samples} samples, fewer than {MIN_FIT_SAMPLES}, "
                         "not fitted; the all-sample mu(I_v) below is outside the law's "
                         "regime.", ""]

@@ -330,8 +330,13 @@ def subset(data: LawData, mask: ArrayLike) -> LawData:
         group=None if data.group is None else np.asarray(data.group)[m])
 
 
-def viscous_regime(data: LawData, stokes_below: float = 1.0, viscous_below: float = 0.1
-                   ) -> LawData:
+# The viscous regime of Boyer et al.'s mu(I_v): ST = I / I_v and I_v below these.
+VISCOUS_STOKES_MAX = 1.0
+VISCOUS_NUMBER_MAX = 0.1
+
+
+def viscous_regime(data: LawData, stokes_below: float = VISCOUS_STOKES_MAX,
+                   viscous_below: float = VISCOUS_NUMBER_MAX) -> LawData:
     """The samples in the viscous regime where Boyer et al. measured mu(I_v): the paper's
     ST = I / I_v below `stokes_below` (dry samples, I_v = 0, have ST = inf) and I_v below
     `viscous_below` (their data reach ~0.1). On inertial samples, and on nearly unloaded
@@ -346,9 +351,8 @@ def fit_law_per_group(law: Law, data: LawData, **kwargs) -> dict[int, LawFit]:
     groups = np.asarray(data.group if data.group is not None else np.zeros(data.friction.size))
     out = {}
     for g in np.unique(groups):
-        part = subset(data, groups == g)
-        out[int(g)] = fit_law(law, replace(part, group=groups[groups == g]),
-                              **kwargs)
+        sel = groups == g
+        out[int(g)] = fit_law(law, replace(subset(data, sel), group=groups[sel]), **kwargs)
     return out
 
 

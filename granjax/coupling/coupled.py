@@ -218,13 +218,11 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         m = moments(form, f)
         solid = SolidBlend(velocity=u_solid.reshape((dim, *grid)),
                            weight=functools.partial(psm_weight, gamma.reshape(grid)))
-        f_post = collide(form, f, tau0, smagorinsky, params.fluid.magic.astype(dtype),
-                         None if body is None else body.reshape((dim,) + (1,) * dim),
+        f_post = collide(form, f, tau0, smagorinsky, params.fluid.magic.astype(dtype), body,
                          solid=solid, m=m)
         m_nodes = m.reshape(m.shape[0], -1)[:, fp.node]                          # (K, N, S)
         stencil_momentum = momentum_to_solid_from_moments(
-            form, m_nodes, gamma[fp.node], u_solid[:, fp.node], tau0, smagorinsky,
-            None if body is None else body.reshape(dim, 1, 1))
+            form, m_nodes, gamma[fp.node], u_solid[:, fp.node], tau0, smagorinsky, body)
         return f_post, stencil_momentum
 
     def step(params: CoupledParams, state: CoupledState) -> CoupledState:

@@ -145,7 +145,7 @@ def momentum_to_solid_from_moments(form: MomentForm, m: jax.Array, solid_fractio
                                    solid_velocity: jax.Array, tau0, smagorinsky_constant,
                                    force: jax.Array | None) -> jax.Array:
     """`momentum_to_solid` from the moments m (K, *nodes) alone, (*nodes, D) [lu]:
-    -B sum_i c_i Omega_NT,i = -B (rho u - 2 j + rho u_s)."""
+    -B sum_i c_i Omega_NT,i = -B (rho u - 2 j + rho u_s); `force` (D, *nodes), (D,) or None."""
     d = form.lattice.d
     force = None if force is None else components(force)
     rho, u, tau = fluid_moments(form, m, tau0, smagorinsky_constant, force)

@@ -15,6 +15,8 @@ density needs the 1 added back.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import jax.numpy as jnp
 
@@ -46,9 +48,16 @@ def macroscopic(lattice: VelocitySet, f: jax.Array, force: jax.Array | None = No
     """
     rho = density(f) + 1.0 if zero_centred else density(f)
     j = momentum(lattice, f)
-    if force is not None:
-        j = j + 0.5 * _broadcast_force(force, j)
-    return rho, j / rho
+    force = None if force is None else components(_broadcast_force(force, j))
+    return rho, jnp.stack(guo_velocity(rho, components(j), force))
+
+
+def guo_velocity(rho: jax.Array, momentum: Sequence, force: Sequence | None = None) -> list:
+    """u_a = (j_a + F_a / 2) / rho per component (Guo, Zheng & Shi 2002): j and F as
+    sequences of D planes (F's may be scalars), F None for no force."""
+    if force is None:
+        return [j / rho for j in momentum]
+    return [(j + 0.5 * fa) / rho for j, fa in zip(momentum, force, strict=True)]
 
 
 def momentum_flux_neq(lattice: VelocitySet, f: jax.Array, feq: jax.Array) -> jax.Array:

@@ -52,6 +52,7 @@ from granjax.lbm.equilibrium import expand as equilibrium_expand
 from granjax.lbm.forcing import guo_coefficients
 from granjax.lbm.lattice import VelocitySet
 from granjax.lbm.layout import components
+from granjax.lbm.macroscopic import guo_velocity
 
 
 def moment_rows(lattice: VelocitySet, with_flux: bool) -> np.ndarray:
@@ -102,8 +103,7 @@ def fluid_moments(form: MomentForm, m: jax.Array, tau0, smagorinsky_constant,
     m = components(m)
     drho, j = m[0], m[1:1 + d]
     rho = 1.0 + drho
-    momentum = j if force is None else [j[a] + 0.5 * force[a] for a in range(d)]
-    u = [momentum[a] / rho for a in range(d)]
+    u = guo_velocity(rho, j, force)
     if not form.collision.les:
         return rho, u, tau0
     # Pi^eq = cs2 drho delta + rho u u in zero-centred storage.
@@ -117,8 +117,8 @@ def node_coefficients(form: MomentForm, m: jax.Array, tau0, smagorinsky_constant
     """(alpha, beta, kappa) of the collision at each node: two (*nodes) planes and
     (K', *nodes).
 
-    m: (K, *nodes) moments; force: (D, *nodes) or (D, 1, ...) or None, the body-force density
-    [lu]; solid: the Noble-Torczynski blend, or None (B = 0).
+    m: (K, *nodes) moments; force: the body-force density [lu], (D, *nodes) or uniform (D,),
+    or None; solid: the Noble-Torczynski blend, or None (B = 0).
     """
     d = form.lattice.d
     force = None if force is None else components(force)

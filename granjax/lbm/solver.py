@@ -182,8 +182,6 @@ def make_fluid(static: FluidStatic) -> tuple[Callable, Callable]:
              force: jax.Array | None = None) -> FluidState:
         f = _streamed(static, walls, params, state.f)
         total_force = _total_force(static, params, force, dtype)
-        if total_force is not None and total_force.ndim == 1:
-            total_force = total_force.reshape(total_force.shape + (1,) * lattice.d)
         tau = tau_from_viscosity(lattice, params.viscosity.astype(dtype))
         return FluidState(f=collide(form, f, tau, params.smagorinsky_constant.astype(dtype),
                                     params.magic.astype(dtype), total_force))
