@@ -213,9 +213,11 @@ def _stack_column(cfg: calibrate.CalibrationConfig, a: float, cache: Path) -> No
 @pytest.mark.slow
 def test_reduced_twin_oblique_drop_recovers_friction_and_restitution(tmp_path):
     """mu_p = 0.34, e = 0.5 recovered within 5 % from (0.51, 0.75) by an oblique drop test
-    alone (two beads, impact parameter 0.6 d, so the contact slides for mu_p < 0.75; 15 ms):
-    one collision, so reverse-mode gradients are exact. Slow: compiling the DEM step forward
-    and in reverse mode costs ~50 s of CPU, twice the default suite's allowance.
+    alone (two beads, impact parameter 0.6 d, 15 ms): one collision, so reverse-mode
+    gradients are exact. The loss has one minimum, at the truth, in a valley curved along
+    mu_p ~ e (loss 1.1 at (0.33, 0.55), 1.3 at (0.35, 0.45), 462 at the start): 60 Adam
+    iterations with the cosine-decayed step stopped in it at (0.316, 0.630), 150 reach
+    (0.3401, 0.4997). Slow: ~40 s of compile and fit, over the default suite's allowance.
     """
     cache = tmp_path / "packings"
     cache.mkdir()
@@ -224,7 +226,7 @@ def test_reduced_twin_oblique_drop_recovers_friction_and_restitution(tmp_path):
         "scene__held_out": None,
         "loss": [{"kind": "rebound", "data": "synthetic", "error": 1e-5, "offset": 0.6,
                   "duration": 0.015}],
-        "optimiser": {"learning_rate": 0.1, "iterations": 60},
+        "optimiser": {"learning_rate": 0.1, "iterations": 150},
         "uncertainty": {"method": "none"},
         "calibration__out_dir": str(tmp_path / "out"),
     }
@@ -241,7 +243,7 @@ def test_reduced_twin_oblique_drop_recovers_friction_and_restitution(tmp_path):
     assert {f.suffix for f in files} == {".json", ".h5", ".png"}
     with h5py.File(next(f for f in files if f.suffix == ".h5")) as fh:
         assert fh.attrs["config_text"] == path.read_text()
-        assert fh["loss_history"].shape == (61,)
+        assert fh["loss_history"].shape == (151,)
         assert "version" in json.loads(fh.attrs["results_json"])
 
 

@@ -154,3 +154,34 @@ def test_oblique_impact_gross_sliding_matches_coulomb_impact_theory(dim):
     assert abs(spin - expected_spin) / abs(expected_spin) < 0.02
     assert abs(float(final.velocity[0, 1]) - e * v_n) / (e * v_n) < 0.01
 
+
+
+@pytest.mark.parametrize("length", [3e-12, 1e-9])
+def test_contact_law_gradient_finite_in_float32_for_a_near_zero_spring(length):
+    """A grain resting on the floor and nudged sideways carries a tangential spring of
+    ~1e-12 m. Re-projecting it into the tangent plane divides by its squared length, whose
+    derivative (~1 / |xi|^4) overflows a float32 below |xi| ~ 2e-10 m: jax.grad w.r.t. the
+    restitution was NaN in the float32 drop test. Gradients must be finite and the
+    restitution's equal float64's; above the float32 floor (3e-10 m, left unrescaled below)
+    the spring's gradient equals float64's too."""
+    def law(restitution, spring, dtype):
+        f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+        normal = f([jnp.sin(1e-3), -jnp.cos(1e-3)])       # the floor, tilted by the step
+        out = dem.contact_law(
+            normal=normal, overlap=f(2e-6), touching=jnp.asarray(True),
+            effective_mass=f(1.1e-5), arm=f(RADIUS), rolling_radius=f(RADIUS),
+            velocity=f([1e-9, -1e-3]), angular_velocity=f([0.0]), spring=spring.astype(dtype),
+            rolling_spring=None, normal_stiffness=f(6e5), restitution=restitution.astype(dtype),
+            stiffness_ratio=f(2 / 7), tangential_damping_ratio=f(0.0), friction=f(0.34),
+            dt=1e-6)
+        return jnp.sum(out.force) + jnp.sum(out.spring) / length
+
+    spring = length * np.asarray([1.0, 0.03])               # 1.7 degrees out of the plane
+    grads = {}
+    for dtype in ("float32", "float64"):
+        g = jax.grad(law, argnums=(0, 1))(jnp.asarray(0.5), jnp.asarray(spring), dtype)
+        grads[dtype] = [np.asarray(x, np.float64) for x in g]
+        assert all(np.all(np.isfinite(x)) for x in grads[dtype]), (dtype, grads[dtype])
+    np.testing.assert_allclose(grads["float32"][0], grads["float64"][0], rtol=1e-3)
+    if length > 3e-10:
+        np.testing.assert_allclose(grads["float32"][1], grads["float64"][1], rtol=1e-3)

@@ -77,7 +77,10 @@ def _carry_into_plane(spring: Array, normal: Array) -> Array:
     projected = spring - _dot(spring, normal) * normal
     old_sq = _dot(spring, spring)
     new_sq = _dot(projected, projected)
-    ok = new_sq > 0.0
+    # Not `> 0`: the derivative of old_sq / new_sq carries 1 / new_sq^2, which overflows a
+    # float32 below new_sq ~ 1e-19 m^2 (and inf times a zero cotangent is NaN). A spring that
+    # short (< 3e-10 m in float32, 1e-77 m in float64) is left unrescaled.
+    ok = new_sq > jnp.sqrt(jnp.finfo(new_sq.dtype).tiny)
     ratio = jnp.where(ok, old_sq / jnp.where(ok, new_sq, 1.0), 1.0)
     return projected * jnp.sqrt(ratio)
 
