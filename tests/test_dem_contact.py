@@ -185,3 +185,15 @@ def test_contact_law_gradient_finite_in_float32_for_a_near_zero_spring(length):
     np.testing.assert_allclose(grads["float32"][0], grads["float64"][0], rtol=1e-3)
     if length > 3e-10:
         np.testing.assert_allclose(grads["float32"][1], grads["float64"][1], rtol=1e-3)
+
+
+@pytest.mark.parametrize("cap_fraction", [0.0, 0.5])
+def test_coulomb_cap_gradient_finite_in_float32_for_a_tiny_trial_force(cap_fraction):
+    """rsqrt(|F|^2) has the derivative |F|^-3, which overflows a float32 for a trial force of
+    1e-18 N (a contact just opening, cap mu F_n = 0): the cap's gradient was NaN there."""
+    from granjax.dem.contact import _coulomb_cap
+
+    trial = jnp.asarray([1e-18, 0.0], jnp.float32)
+    cap = jnp.asarray(cap_fraction * 1e-18, jnp.float32)
+    grads = jax.grad(lambda f, c: jnp.sum(_coulomb_cap(f, c)[0]), argnums=(0, 1))(trial, cap)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads), grads

@@ -72,15 +72,23 @@ def _dot(a: Array, b: Array) -> Array:
     return out
 
 
+def _smallest_square(square: Array) -> Array:
+    """The smallest squared length (or force) whose inverse square is still finite.
+
+    Rescaling by old_sq / new_sq or by rsqrt(|F|^2) has derivatives ~ 1 / new_sq^2 and
+    |F|^-3, which overflow a float32 below new_sq ~ 1e-19 (and inf times a zero cotangent is
+    NaN, so masking the result does not help). Squares under this bound (lengths < 3e-10 m
+    or forces < 3e-10 N in float32, 1e-77 in float64) are treated as zero.
+    """
+    return jnp.sqrt(jnp.finfo(square.dtype).tiny)
+
+
 def _carry_into_plane(spring: Array, normal: Array) -> Array:
     """Remove the normal part of a spring and restore its length (Luding 2008, Eq. 13)."""
     projected = spring - _dot(spring, normal) * normal
     old_sq = _dot(spring, spring)
     new_sq = _dot(projected, projected)
-    # Not `> 0`: the derivative of old_sq / new_sq carries 1 / new_sq^2, which overflows a
-    # float32 below new_sq ~ 1e-19 m^2 (and inf times a zero cotangent is NaN). A spring that
-    # short (< 3e-10 m in float32, 1e-77 m in float64) is left unrescaled.
-    ok = new_sq > jnp.sqrt(jnp.finfo(new_sq.dtype).tiny)
+    ok = new_sq > _smallest_square(new_sq)     # shorter springs are left unrescaled
     ratio = jnp.where(ok, old_sq / jnp.where(ok, new_sq, 1.0), 1.0)
     return projected * jnp.sqrt(ratio)
 
@@ -88,7 +96,7 @@ def _carry_into_plane(spring: Array, normal: Array) -> Array:
 def _coulomb_cap(force: Array, cap: Array) -> tuple[Array, Array]:
     """Scale `force` onto |force| <= cap; returns (capped force, slipping mask)."""
     force_sq = _dot(force, force)
-    slip = force_sq > cap**2
+    slip = force_sq > jnp.maximum(cap**2, _smallest_square(force_sq))
     scale = cap * jax.lax.rsqrt(jnp.where(slip, force_sq, 1.0))
     return jnp.where(slip, force * scale, force), slip
 
