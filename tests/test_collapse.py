@@ -107,8 +107,12 @@ def test_runout_gradient_matches_central_differences(smoke_scene):
 
     The runout is piecewise smooth in (mu_p, e): each contact onset and stick-slip switch
     inside the finite-difference interval adds a kink that the derivative does not see.
-    With h = 1e-5 relative no event falls inside the interval (h = 1e-4 already catches one
-    for e: FD moves by 8 %), and float64 round-off, ~1e-17 m / 1e-5, is negligible. Over
+    How wide an interval stays clear of them depends on the packing, which the settling
+    run makes anew (so a change in round-off makes another one): at one packing FD of e
+    moved by 35 % between h = 1e-6 and 1e-5 relative, at another h = 1e-4 moved it by 8 %.
+    h = 1e-7 relative: FD at 1e-7 and 1e-6 agree to 0.7 % or better at both packings, the
+    gradient matches FD(1e-7) to 1e-4, and float64 round-off, ~1e-17 m / 1e-7, is
+    negligible. Over
     this short flow the trajectory has not yet gone chaotic: at 0.75 tau_c the two already
     disagree in sign (see docs/collapse.md), as expected for contact dynamics (Metz et al.
     2021, arXiv:2111.05803).
@@ -134,9 +138,9 @@ def test_runout_gradient_matches_central_differences(smoke_scene):
             plus, minus = with_values(mu0, e0 + h), with_values(mu0, e0 - h)
         return float(runout(plus) - runout(minus)) / (2 * h)
 
-    fd_mu, fd_e = central("mu", 1e-5 * mu0), central("e", 1e-5 * e0)
-    assert g_mu == pytest.approx(fd_mu, rel=0.05)
-    assert g_e == pytest.approx(fd_e, rel=0.05)
+    fd_mu, fd_e = central("mu", 1e-7 * mu0), central("e", 1e-7 * e0)
+    assert g_mu == pytest.approx(fd_mu, rel=0.01)
+    assert g_e == pytest.approx(fd_e, rel=0.01)
     print(f"dL_f/dmu_p: grad {g_mu:.6g} vs FD {fd_mu:.6g}; dL_f/de: grad {g_e:.6g} "
           f"vs FD {fd_e:.6g} [m]")
 

@@ -131,6 +131,8 @@ def contact_law(*, normal: Array, overlap: Array, touching: Array, effective_mas
         partner's [m/s] (includes both rotations).
       angular_velocity: (..., A) omega_body - omega_partner [1/s] (rolling only).
       spring, rolling_spring: (..., D) history [m]; `rolling_spring=None` disables rolling.
+      restitution, friction: scalars, or (...) per contact (pairs and walls evaluated in one
+        call); the other parameters are scalars.
       dt: time step [s] by which the springs grow; 0 evaluates the force without growth.
     """
     gamma_n = damping_coefficient(restitution, normal_stiffness, effective_mass)[..., None]
@@ -154,7 +156,7 @@ def contact_law(*, normal: Array, overlap: Array, touching: Array, effective_mas
     v_t = velocity - approach * normal
     xi = _carry_into_plane(spring, normal) + v_t * dt
     trial = -k_t * xi - gamma_t * v_t
-    f_t, slip = _coulomb_cap(trial, friction * compressive)
+    f_t, slip = _coulomb_cap(trial, jnp.asarray(friction)[..., None] * compressive)
     xi = jnp.where(slip, -(f_t + gamma_t * v_t) / k_t, xi)
 
     force = jnp.where(on, f_t - f_n * normal, 0.0)

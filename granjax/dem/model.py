@@ -224,14 +224,20 @@ class Contacts(NamedTuple):
 
 # -- contact evaluation ------------------------------------------------------------------------
 
-def _pair_contacts(params: DEMParams, position: Array, velocity: Array, omega: Array,
-                   radius: Array, mass: Array, idx: Array, spring: Array,
-                   rolling: Array | None, dt: float
-                   ) -> tuple[ContactResult, Array, Array, Array, Array]:
-    """Every listed pair once, seen from i = idx[1] with partner j = idx[0] (j < i).
+def _law_parameters(params: DEMParams) -> dict[str, Array]:
+    """The contact law's parameters shared by particle-particle and particle-wall contacts."""
+    return dict(normal_stiffness=params.normal_stiffness,
+                stiffness_ratio=params.stiffness_ratio,
+                tangential_damping_ratio=params.tangential_damping_ratio,
+                rolling_friction=params.rolling_friction,
+                rolling_damping_ratio=params.rolling_damping_ratio)
 
-    Returns the contact results (P, ...) for i, the branch x_j - x_i, the touching mask,
-    the partner's torque (P, A) and the normal (P, D)."""
+
+def _pair_inputs(params: DEMParams, position: Array, velocity: Array, omega: Array,
+                 radius: Array, mass: Array, idx: Array, spring: Array,
+                 rolling: Array | None) -> tuple[dict[str, Array], Array, Array]:
+    """`contact_law` inputs (P, ...) of every listed pair once, seen from i = idx[1] with
+    partner j = idx[0] (j < i); also the branch x_j - x_i and j's lever arm (P,)."""
     n = position.shape[0]
     j, i = idx[0], idx[1]
     valid = j < n
@@ -249,26 +255,60 @@ def _pair_contacts(params: DEMParams, position: Array, velocity: Array, omega: A
     dist = jnp.sqrt(jnp.where(valid, _dot(branch, branch)[:, 0], 1.0))
     normal = branch / dist[:, None]
     overlap = (r_i + r_j) - dist
-    touching = valid & (overlap > 0.0)
     arm_i = r_i - 0.5 * overlap
     arm_j = r_j - 0.5 * overlap
     # Velocity of i's material point at the contact minus j's (Luding 2008, Eq. 8).
     v_rel = v_i - v_j + omega_cross(arm_i[:, None] * w_i + arm_j[:, None] * w_j, normal)
-    result = contact_law(
-        normal=normal, overlap=overlap, touching=touching,
+    inputs = dict(
+        normal=normal, overlap=overlap, touching=valid & (overlap > 0.0),
         effective_mass=m_i * m_j / (m_i + m_j), arm=arm_i,
         rolling_radius=arm_i * arm_j / (arm_i + arm_j), velocity=v_rel,
         angular_velocity=w_i - w_j, spring=spring, rolling_spring=rolling,
-        normal_stiffness=params.normal_stiffness, restitution=params.restitution,
-        stiffness_ratio=params.stiffness_ratio,
-        tangential_damping_ratio=params.tangential_damping_ratio, friction=params.friction,
-        rolling_friction=params.rolling_friction,
-        rolling_damping_ratio=params.rolling_damping_ratio, dt=dt)
-    # j receives -force at its own lever arm, and the opposite rolling torque.
+        restitution=params.restitution, friction=params.friction)
+    return inputs, branch, arm_j
+
+
+def _partner_torque(result: ContactResult, normal: Array, arm_j: Array) -> Array:
+    """j receives -force at its own lever arm, and the opposite rolling torque."""
     torque_j = cross(arm_j[:, None] * normal, result.force)
     if result.rolling_torque is not None:
         torque_j = torque_j - result.rolling_torque
-    return result, branch, touching, torque_j, normal
+    return torque_j
+
+
+def _pair_contacts(params: DEMParams, position: Array, velocity: Array, omega: Array,
+                   radius: Array, mass: Array, idx: Array, spring: Array,
+                   rolling: Array | None, dt: float
+                   ) -> tuple[ContactResult, Array, Array, Array, Array]:
+    """Every listed pair once, seen from i = idx[1] with partner j = idx[0] (j < i).
+
+    Returns the contact results (P, ...) for i, the branch x_j - x_i, the touching mask,
+    the partner's torque (P, A) and the normal (P, D)."""
+    inputs, branch, arm_j = _pair_inputs(params, position, velocity, omega, radius, mass,
+                                         idx, spring, rolling)
+    result = contact_law(**inputs, **_law_parameters(params), dt=dt)
+    return (result, branch, inputs["touching"], _partner_torque(result, inputs["normal"], arm_j),
+            inputs["normal"])
+
+
+def _wall_inputs(static: DEMStatic, params: DEMParams, position: Array, velocity: Array,
+                 omega: Array, radius: Array, mass: Array, time: Array, spring: Array,
+                 rolling: Array | None) -> tuple[dict[str, Array], Array, Array]:
+    """`contact_law` inputs (N, S, ...) of all (particle, wall slot) pairs; also the branch
+    to the contact point and the wall index (N, S) of each slot."""
+    geo = wall_geometry(static.box, static.walls, static.gate, position, time,
+                        params.gate_position, params.gate_bottom, params.gate_lift_speed)
+    overlap = radius[:, None] - geo.distance
+    arm = geo.distance
+    w_i = jnp.broadcast_to(omega[:, None, :], geo.normal.shape[:2] + omega.shape[1:])
+    v_rel = velocity[:, None, :] - geo.velocity + omega_cross(arm[..., None] * w_i, geo.normal)
+    inputs = dict(
+        normal=geo.normal, overlap=overlap, touching=overlap > 0.0,
+        effective_mass=jnp.broadcast_to(mass[:, None], overlap.shape), arm=arm,
+        rolling_radius=arm, velocity=v_rel, angular_velocity=w_i, spring=spring,
+        rolling_spring=rolling, restitution=params.wall_restitution,
+        friction=params.wall_friction)
+    return inputs, arm[..., None] * geo.normal, geo.index
 
 
 def _wall_contacts(static: DEMStatic, params: DEMParams, position: Array, velocity: Array,
@@ -277,33 +317,59 @@ def _wall_contacts(static: DEMStatic, params: DEMParams, position: Array, veloci
                    ) -> tuple[ContactResult, Array, Array, Array]:
     """All (particle, wall slot) pairs: results (N, S, ...), branch to the contact point,
     touching mask, and the wall index (N, S) of each slot."""
-    geo = wall_geometry(static.box, static.walls, static.gate, position, time,
-                        params.gate_position, params.gate_bottom, params.gate_lift_speed)
-    overlap = radius[:, None] - geo.distance
-    touching = overlap > 0.0
-    arm = geo.distance
-    w_i = jnp.broadcast_to(omega[:, None, :], geo.normal.shape[:2] + omega.shape[1:])
-    v_rel = velocity[:, None, :] - geo.velocity + omega_cross(arm[..., None] * w_i, geo.normal)
-    result = contact_law(
-        normal=geo.normal, overlap=overlap, touching=touching,
-        effective_mass=jnp.broadcast_to(mass[:, None], overlap.shape), arm=arm,
-        rolling_radius=arm, velocity=v_rel, angular_velocity=w_i, spring=spring,
-        rolling_spring=rolling, normal_stiffness=params.normal_stiffness,
-        restitution=params.wall_restitution, stiffness_ratio=params.stiffness_ratio,
-        tangential_damping_ratio=params.tangential_damping_ratio,
-        friction=params.wall_friction, rolling_friction=params.rolling_friction,
-        rolling_damping_ratio=params.rolling_damping_ratio, dt=dt)
-    return result, arm[..., None] * geo.normal, touching, geo.index
+    inputs, branch, index = _wall_inputs(static, params, position, velocity, omega, radius,
+                                         mass, time, spring, rolling)
+    result = contact_law(**inputs, **_law_parameters(params), dt=dt)
+    return result, branch, inputs["touching"], index
+
+
+def _joint_law(pair: dict[str, Array], wall: dict[str, Array], params: DEMParams,
+               dt: float) -> tuple[ContactResult, ContactResult]:
+    """`contact_law` once over the P pairs and the N S wall slots together.
+
+    The law is ~100 elementwise operations on (contacts, D) arrays; evaluated twice, pairs
+    and walls each paid them as separate small kernels, and their reverse mode twice again
+    (the DEM substep's reverse pass is dispatch-bound on CPU, docs/inverse.md). The values
+    are those of two separate calls, element by element.
+    """
+    n_pair = pair["overlap"].shape[0]
+    wall_shape = wall["overlap"].shape                       # (N, S)
+    scalars = ("restitution", "friction")
+
+    def flat(key, value):
+        if key in scalars:
+            return jnp.broadcast_to(value, wall_shape).reshape(-1)
+        return None if value is None else value.reshape((-1,) + value.shape[2:])
+
+    def joined(key):
+        a, b = pair[key], flat(key, wall[key])
+        if a is None:
+            return None
+        if key in scalars:
+            a = jnp.broadcast_to(a, (n_pair,))
+        return jnp.concatenate([a, b])
+
+    result = contact_law(**{k: joined(k) for k in pair}, **_law_parameters(params), dt=dt)
+
+    def part(x, wall_part):
+        if x is None:
+            return None
+        return x[n_pair:].reshape(wall_shape + x.shape[1:]) if wall_part else x[:n_pair]
+
+    return (ContactResult(*(part(x, False) for x in result)),
+            ContactResult(*(part(x, True) for x in result)))
 
 
 def _all_forces(static: DEMStatic, params: DEMParams, state: DEMState, position: Array,
                 velocity: Array, omega: Array, time: Array, idx: Array, pair_spring: Array,
                 pair_rolling: Array | None, dt: float):
     n = position.shape[0]
-    pair, _, _, torque_j, _ = _pair_contacts(params, position, velocity, omega, state.radius,
-                                             state.mass, idx, pair_spring, pair_rolling, dt)
-    wall, _, _, _ = _wall_contacts(static, params, position, velocity, omega, state.radius,
-                                   state.mass, time, state.wall_spring, state.wall_rolling, dt)
+    pair_in, _, arm_j = _pair_inputs(params, position, velocity, omega, state.radius,
+                                     state.mass, idx, pair_spring, pair_rolling)
+    wall_in, _, _ = _wall_inputs(static, params, position, velocity, omega, state.radius,
+                                 state.mass, time, state.wall_spring, state.wall_rolling)
+    pair, wall = _joint_law(pair_in, wall_in, params, dt)
+    torque_j = _partner_torque(pair, pair_in["normal"], arm_j)
     # Newton's third law: one scatter over both ends of every pair; padding (index N) drops.
     ends = jnp.concatenate([idx[1], idx[0]])
     force = jax.ops.segment_sum(jnp.concatenate([pair.force, -pair.force]), ends, n + 1)[:n]
