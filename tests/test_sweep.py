@@ -235,7 +235,7 @@ def test_interrupted_sweep_resumes_from_its_checkpoint(batch, separate_runs, mon
     checkpoint of the second: the resumed run records the 5 frames of an uninterrupted one
     (the first 3 read back from the file) and ends where each member run alone ends (same
     tolerance as the batch itself, module docstring). A checkpoint written for other members
-    is refused in one line."""
+    is refused in one line; a finished batch is not rerun by a resume."""
     real = sw.make_batch_advance
 
     def crashing(sweep, *args):
@@ -266,6 +266,22 @@ def test_interrupted_sweep_resumes_from_its_checkpoint(batch, separate_runs, mon
     other = dataclasses.replace(batch, member_texts=[t + "#" for t in batch.member_texts])
     with pytest.raises(ConfigError, match="different config"):
         sw.run_batch(other, progress=False, resume=True)
+
+    # The batch finished and its member files are written, then the dry run died: --resume
+    # takes the files of this batch as done and runs nothing; other members' files are not.
+    paths = sw.write_members(batch, run, make_plots=False, log=lambda *_: None)
+    ckpt.unlink(missing_ok=True)
+    assert sw.finished_members(batch) == paths
+    assert sw.finished_members(other) is None
+
+    def must_not_run(*args):
+        raise AssertionError("a finished batch was rerun")
+
+    monkeypatch.setattr(sw, "make_batch_advance", must_not_run)
+    assert sw.run_sweep(batch, progress=False, make_plots=False, resume=True,
+                        log=lambda *_: None) == paths
+    with pytest.raises(AssertionError, match="rerun"):
+        sw.run_sweep(other, progress=False, make_plots=False, resume=True)
 
 
 @pytest.mark.parametrize("edit, field", [

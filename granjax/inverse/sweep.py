@@ -562,11 +562,33 @@ def write_members(sweep: BatchedSweep, run: BatchRun, *, make_plots: bool = True
     return paths
 
 
+def finished_members(sweep: BatchedSweep) -> list[Path] | None:
+    """The member files of a completed run of this very batch (each written for its
+    member's config text), or None if any is missing, unreadable or for another config."""
+    paths = [Path(sweep.config.out_dir) / f"{sim.name}.h5" for sim in sweep.members]
+    for path, text in zip(paths, sweep.member_texts, strict=True):
+        try:
+            with io.open_results(path) as fh:
+                if fh.attrs.get("config_toml") != text:
+                    return None
+        except ConfigError:
+            return None
+    return paths
+
+
 def run_sweep(sweep: BatchedSweep, *, progress: bool = True, make_plots: bool = True,
               resume: bool = False, log: Callable[[str], None] = print) -> list[Path]:
     """`run_batch` (checkpointed every `[sweep].checkpoint_every` frames, resumed with
     `resume`) then `write_members`: the member results files, in the order of the values.
-    The checkpoint is removed once every member's file is written."""
+    The checkpoint is removed once every member's file is written, so `resume` without a
+    checkpoint but with every member file of this batch in place (the dry run died after
+    the batch) returns those files and runs nothing."""
+    if resume and not checkpoint_path(sweep).exists():
+        done = finished_members(sweep)
+        if done is not None:
+            log(f"granjax: resume: the batch already finished ({len(done)} member files "
+                f"for this config in {sweep.config.out_dir}/), not rerun")
+            return done
     run = run_batch(sweep, progress=progress, checkpoint_every=sweep.config.checkpoint_every,
                     resume=resume)
     paths = write_members(sweep, run, make_plots=make_plots, log=log)
