@@ -329,8 +329,9 @@ def _joint_law(pair: dict[str, Array], wall: dict[str, Array], params: DEMParams
 
     The law is ~100 elementwise operations on (contacts, D) arrays; evaluated twice, pairs
     and walls each paid them as separate small kernels, and their reverse mode twice again
-    (the DEM substep's reverse pass is dispatch-bound on CPU, docs/inverse.md). The values
-    are those of two separate calls, element by element.
+    (the DEM substep's reverse pass is dispatch-bound on CPU, docs/inverse.md). Each element
+    goes through the same arithmetic as in two separate calls: equal to round-off (XLA may
+    contract multiply-adds differently in the larger kernels; docs/dem.md).
     """
     n_pair = pair["overlap"].shape[0]
     wall_shape = wall["overlap"].shape                       # (N, S)
