@@ -187,13 +187,28 @@ def test_contact_law_gradient_finite_in_float32_for_a_near_zero_spring(length):
         np.testing.assert_allclose(grads["float32"][1], grads["float64"][1], rtol=1e-3)
 
 
+@pytest.mark.parametrize("size", [1e-18, 1e-6])
 @pytest.mark.parametrize("cap_fraction", [0.0, 0.5])
-def test_coulomb_cap_gradient_finite_in_float32_for_a_tiny_trial_force(cap_fraction):
+def test_coulomb_cap_gradient_finite_in_float32_for_a_tiny_trial_force(size, cap_fraction):
     """rsqrt(|F|^2) has the derivative |F|^-3, which overflows a float32 for a trial force of
-    1e-18 N (a contact just opening, cap mu F_n = 0): the cap's gradient was NaN there."""
+    1e-18 N (a contact just opening, cap mu F_n = 0): the cap's gradient was NaN there. The
+    gradient must be finite, Coulomb's |F_t| <= cap must hold to the float32 floor
+    (3.3e-10 N), and above the floor the float32 cap equals float64's, value and gradient."""
     from granjax.dem.contact import _coulomb_cap
 
-    trial = jnp.asarray([1e-18, 0.0], jnp.float32)
-    cap = jnp.asarray(cap_fraction * 1e-18, jnp.float32)
-    grads = jax.grad(lambda f, c: jnp.sum(_coulomb_cap(f, c)[0]), argnums=(0, 1))(trial, cap)
-    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads), grads
+    def capped(dtype):
+        trial = jnp.asarray([size, 0.3 * size], dtype)
+        cap = jnp.asarray(cap_fraction * size, dtype)
+        value = _coulomb_cap(trial, cap)[0]
+        grads = jax.grad(lambda f, c: jnp.sum(_coulomb_cap(f, c)[0]), argnums=(0, 1))(
+            trial, cap)
+        return np.asarray(value, np.float64), [np.asarray(g, np.float64) for g in grads]
+
+    value, grads = capped(jnp.float32)
+    assert all(np.all(np.isfinite(g)) for g in grads), grads
+    assert np.linalg.norm(value) <= max(cap_fraction * size * (1 + 1e-6), 3.3e-10)
+    if size > 3.3e-10:
+        value64, grads64 = capped(jnp.float64)
+        np.testing.assert_allclose(value, value64, rtol=1e-6)
+        for g, g64 in zip(grads, grads64, strict=True):
+            np.testing.assert_allclose(g, g64, rtol=1e-5, atol=1e-7)
