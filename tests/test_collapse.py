@@ -60,6 +60,16 @@ def test_bad_collapse_config_is_one_line_naming_the_field(changes, field):
     assert "\n" not in message and field in message
 
 
+def test_deposition_friction_sets_the_pour_and_not_the_collapse():
+    cfg, params = collapse.read_collapse_config(_doc())
+    spec = collapse.packing_spec(cfg, params)
+    assert (spec.friction, spec.wall_friction) == (0.34, 0.34)       # the scene's own
+    cfg, params = collapse.read_collapse_config(_doc(column__deposition_friction=0.0))
+    spec = collapse.packing_spec(cfg, params)
+    assert (spec.friction, spec.wall_friction) == (0.0, 0.0)
+    assert float(params.friction) == pytest.approx(0.34)             # the collapse keeps it
+
+
 def test_unknown_table_and_missing_fluid_coupling_are_one_line():
     doc = _doc(fluidd__viscosity=1e-3)
     with pytest.raises(ConfigError, match=r"unknown table \[fluidd\]"):

@@ -65,3 +65,11 @@ def test_packing_save_load_round_trip_and_cache(column, tmp_path):
     (tmp_path / "junk.h5").write_bytes(b"not hdf5")
     with pytest.raises(ConfigError, match="not a readable HDF5"):
         pk.load_packing(tmp_path / "junk.h5")
+
+
+def test_frictionless_pour_packs_denser_than_the_frictional_one(column):
+    """[column].deposition_friction = 0 is how a dense column is made (Rondon et al. 2011's
+    dense against loose); same grains and seed, only the pour's friction differs."""
+    dense = pk.deposit(dataclasses.replace(SPEC, friction=0.0, wall_friction=0.0))
+    assert dense.kinetic_ratio < SPEC.ke_threshold
+    assert dense.solid_fraction > column.solid_fraction + 0.03

@@ -95,6 +95,9 @@ class CollapseConfig:
     observable_width: float       # smoothing length of the runout / height maxima [m]
     front_gap: float              # presence gap of the front [m]
     profile_points: int           # grid points of h(x)
+    # Grain-grain and grain-wall friction while the column is poured (None: the scene's):
+    # a frictionless pour packs densely, a frictional one loosely (Rondon et al. 2011).
+    deposition_friction: float | None = None
 
     @property
     def aspect_ratio(self) -> float:
@@ -173,6 +176,7 @@ def read_collapse_config(doc: Document) -> tuple[CollapseConfig, DEMParams]:
                           f"grains (must be >= 2 d = {4 * r_max:g}) [m]")
     seed = col.integer("packing_seed", 0, lo=0)
     cache = col.string("packing_cache", "out/packings")
+    pour_friction = col.number("deposition_friction", None, lo=0.0)
     col.finish()
 
     gate = doc.section("gate")
@@ -206,7 +210,7 @@ def read_collapse_config(doc: Document) -> tuple[CollapseConfig, DEMParams]:
         density=density, disc_depth=disc_depth, steps_per_contact=steps_per_contact,
         time_step=dt, skin=skin, gate_mode=mode, gate_lift_speed=lift, packing_seed=seed,
         packing_cache=cache or None, observable_width=width, front_gap=gap,
-        profile_points=points)
+        profile_points=points, deposition_friction=pour_friction)
     return cfg, params
 
 
@@ -237,12 +241,15 @@ class CollapseScene:
 
 
 def packing_spec(cfg: CollapseConfig, params: DEMParams) -> PackingSpec:
-    """The deposition that builds this scene's column (scene stiffness and friction)."""
+    """The deposition that builds this scene's column: the scene's stiffness, and its
+    friction unless `[column].deposition_friction` sets the pour's (grains and walls)."""
+    pour = cfg.deposition_friction
     return PackingSpec(
         dimension=cfg.dimension, column_length=cfg.column_length,
         column_height=cfg.column_height, radius=cfg.radius, radius_spread=cfg.radius_spread,
         density=cfg.density, normal_stiffness=float(params.normal_stiffness),
-        friction=float(params.friction), wall_friction=float(params.wall_friction),
+        friction=float(params.friction) if pour is None else pour,
+        wall_friction=float(params.wall_friction) if pour is None else pour,
         seed=cfg.packing_seed, depth=cfg.tank[2] if cfg.dimension == 3 else 0.0,
         disc_depth=cfg.disc_depth, dtype=cfg.dtype)
 

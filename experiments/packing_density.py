@@ -1,0 +1,223 @@
+"""Loose against dense columns, dry and immersed: does the initial solid fraction set the runout?
+
+Rondon, Pouliquen & Aussillous (2011) collapsed the same column in a viscous fluid from a
+loose and from a dense packing: the loose column (3D, phi = 0.55) ran out far and fast, the
+dense one (phi = 0.60) about half as far and slowly, because a dense column must dilate to
+flow, which sucks fluid in (negative pore pressure) and holds the grains together until the
+fluid has seeped in. Dry, no fluid has to move, and the difference is much smaller. The
+seed paper's columns are poured (loose); this experiment asks whether granjax's coupled
+model reproduces the packing-fraction effect, and how large it is beside the 10-20 %
+packing-to-packing scatter of one runout.
+
+Runs the paper's A = 1.73 column (configs `dry_collapse`, `immersed_water` (1e-3 Pa s,
+inertial), `immersed_eta_1` (0.1 Pa s, viscous) and that one again with the hydrodynamic
+radius 0.9 r instead of 0.8 r ("tight": pore throats of 0.1 d, a less permeable column)) from
+two packings each:
+
+- **loose**: poured with the scene's friction (mu_p = mu_w = 0.34), phi ~ 0.76 in 2D;
+- **dense**: poured frictionless (`[column].deposition_friction = 0`), phi ~ 0.84, the 2D
+  random close packing; the collapse itself then runs with mu_p = 0.34 as the loose one.
+
+over packing seeds `SEEDS`; everything else is the config's (tank, resolution, duration).
+Each run writes out/packing_density/runs/<name>.h5 and is skipped when that file exists, so
+an interrupted experiment resumes. Outputs: out/packing_density/packing_density.png (the
+front histories, loose against dense, per fluid) and deposits.png, and the table
+experiments/packing_density_results.csv, printed as markdown.
+
+    nice -n 10 .venv/bin/python experiments/packing_density.py [--seeds 0 1] [--replot]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from granjax import io, simulate  # noqa: E402
+from granjax.config import Document  # noqa: E402
+from granjax.scenes import collapse  # noqa: E402
+
+CASES = {"dry": "dry_collapse", "water": "immersed_water", "viscous": "immersed_eta_1",
+         "tight": "immersed_eta_1"}
+# The "tight" case is the viscous one with narrower 2D pore throats (0.1 d between touching
+# discs instead of 0.2 d): a less permeable column, where pore pressure lasts longer.
+FLUID_CHANGES = {"tight": {"hydrodynamic_radius_ratio": 0.9}}
+TITLES = {"dry": "dry", "water": "water, 1e-3 Pa s", "viscous": "0.1 Pa s",
+          "tight": "0.1 Pa s, hydrodynamic radius 0.9 r"}
+# Pour friction of each packing state (None: the scene's own, 0.34).
+PACKINGS = {"loose": None, "dense": 0.0}
+SEEDS = (0, 1)
+MOVING_SPEED = 0.01          # [m/s]: a disc faster than this in the last frame still moves
+OUT = ROOT / "out" / "packing_density"
+RESULTS = ROOT / "experiments" / "packing_density_results.csv"
+
+
+def run_name(case: str, packing: str, seed: int) -> str:
+    return f"{case}_{packing}_seed{seed}"
+
+
+def scene_data(case: str, packing: str, seed: int) -> dict:
+    """The case's config with this packing state and seed, writing under OUT/runs."""
+    data = tomllib.loads((ROOT / "configs" / f"{CASES[case]}.toml").read_text())
+    data["scene"]["name"] = run_name(case, packing, seed)
+    data["column"].update(packing_seed=seed, packing_cache=str(ROOT / "out" / "packings"))
+    if PACKINGS[packing] is not None:
+        data["column"]["deposition_friction"] = PACKINGS[packing]
+    data["run"]["out_dir"] = str(OUT / "runs")
+    data.get("fluid", {}).update(FLUID_CHANGES.get(case, {}))
+    return data
+
+
+def toml_text(data: dict) -> str:
+    """The document as TOML (tables of scalars), stored in the HDF5 as `granjax run` does."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return repr(v)
+    lines = []
+    for table, entries in data.items():
+        lines += [f"[{table}]"] + [f"{k} = {value(v)}" for k, v in entries.items()] + [""]
+    return "\n".join(lines)
+
+
+def run_one(case: str, packing: str, seed: int) -> Path:
+    """Run (or resume) one collapse; skipped when its HDF5 exists."""
+    name = run_name(case, packing, seed)
+    path = OUT / "runs" / f"{name}.h5"
+    if path.exists():
+        return path
+    data = scene_data(case, packing, seed)
+    sim, _ = collapse.build(Document(data, source=f"packing_density {name}"))
+    t0 = time.perf_counter()
+    print(f"{name}: {sim.n_steps} steps", flush=True)
+    path = simulate.run(sim, OUT / "runs", config_text=toml_text(data), resume=True,
+                        progress=False, make_plots=False)
+    print(f"{name}: done in {time.perf_counter() - t0:.0f} s", flush=True)
+    return path
+
+
+def result_row(path: Path) -> dict:
+    with io.open_results(path) as fh:
+        case, packing, seed = path.stem.rsplit("_", 2)
+        radius = fh["radius"][()]
+        t = fh["time"][()]
+        front = np.max(fh["frames/position"][:, :, 0] + radius[None], axis=1)
+        length = float(fh.attrs["column_length"])
+        final = front[-1]
+        # Time for the front to cover 90 % of its final advance: how fast the column flows.
+        advance = (front - front[0]) / max(final - front[0], 1e-12)
+        t90 = float(t[np.argmax(advance >= 0.9)])
+        speed = np.linalg.norm(fh["frames/velocity"][-1], axis=-1)
+        return {
+            "name": path.stem, "case": case, "packing": packing, "seed": int(seed[4:]),
+            "discs": int(radius.shape[0]), "solid_fraction": float(fh.attrs["solid_fraction"]),
+            "a": float(fh.attrs["aspect_ratio"]),
+            "runout": float(fh["normalised_runout"][()]),
+            "height": float(fh["normalised_height"][()]),
+            "t90_s": t90, "t90_tau_c": t90 / float(fh.attrs["collapse_time"]),
+            "t_end_s": float(t[-1]),
+            "moving_at_end": float(np.mean(speed > MOVING_SPEED)),
+            "front_norm": ((front - length) / length).tolist(), "time": t.tolist(),
+            "wall_s": float(fh.attrs.get("wall_time_s", math.nan)),
+        }
+
+
+def write_table(rows: list[dict]) -> str:
+    keys = ["name", "case", "packing", "seed", "discs", "solid_fraction", "a", "runout",
+            "height", "t90_s", "t90_tau_c", "t_end_s", "moving_at_end", "wall_s"]
+    with RESULTS.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{row[k]:.4g}" if isinstance(row[k], float) else row[k])
+                             for k in keys})
+    lines = ["| case | packing | seed | discs | phi | (L_f-L_i)/L_i | H_f/L_i | t_90 [s] "
+             "| t_end [s] | moving at end |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['packing']} | {r['seed']} | {r['discs']} | "
+                     f"{r['solid_fraction']:.3f} | {r['runout']:.2f} | {r['height']:.3f} | "
+                     f"{r['t90_s']:.2f} | {r['t_end_s']:.2f} | "
+                     f"{100 * r['moving_at_end']:.0f} % |")
+    lines += ["", "| case | loose (L_f-L_i)/L_i | dense | dense / loose | loose t_90 [s] "
+              "| dense t_90 [s] |", "|---|---|---|---|---|---|"]
+    for case in CASES:
+        loose = [r for r in rows if r["case"] == case and r["packing"] == "loose"]
+        dense = [r for r in rows if r["case"] == case and r["packing"] == "dense"]
+        if not loose or not dense:
+            continue
+        lr, dr = (np.mean([r["runout"] for r in s]) for s in (loose, dense))
+        lt, dt = (np.mean([r["t90_s"] for r in s]) for s in (loose, dense))
+        lines.append(f"| {case} | {lr:.2f} | {dr:.2f} | {dr / lr:.2f} | {lt:.2f} | "
+                     f"{dt:.2f} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict]) -> Path:
+    cases = [c for c in CASES if any(r["case"] == c for r in rows)]
+    ncols = min(2, len(cases))
+    nrows = math.ceil(len(cases) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 3.6 * nrows),
+                             constrained_layout=True, squeeze=False, sharey=True)
+    colours = {"loose": "tab:orange", "dense": "tab:blue"}
+    for ax in axes.flat[len(cases):]:
+        ax.set_visible(False)
+    for ax, case in zip(axes.flat, cases, strict=False):   # spare panels hidden above
+        for r in rows:
+            if r["case"] != case:
+                continue
+            ax.plot(r["time"], r["front_norm"], color=colours[r["packing"]],
+                    ls="-" if r["seed"] == SEEDS[0] else "--",
+                    label=f"{r['packing']} (phi {r['solid_fraction']:.2f}), seed {r['seed']}")
+        ax.set_title(f"A = 1.73 column, {TITLES[case]}", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("(x_f - L_i) / L_i  (leading grain)")
+    path = OUT / "packing_density.png"
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--replot", action="store_true", help="only tabulate and plot the runs "
+                                                          "that exist")
+    args = ap.parse_args()
+    (OUT / "runs").mkdir(parents=True, exist_ok=True)
+    paths = []
+    for seed in args.seeds:
+        for case in args.cases:
+            for packing in PACKINGS:
+                path = OUT / "runs" / f"{run_name(case, packing, seed)}.h5"
+                if not args.replot:
+                    path = run_one(case, packing, seed)
+                if path.exists():
+                    paths.append(path)
+    rows = [result_row(p) for p in paths]
+    if not rows:
+        raise SystemExit(f"no runs under {OUT / 'runs'}: run without --replot first")
+    print(write_table(rows))
+    print(f"figure: {plot(rows)}")
+
+
+if __name__ == "__main__":
+    main()
