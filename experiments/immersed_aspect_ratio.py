@@ -20,7 +20,7 @@ Design (the cost of a run is lattice cells x lattice steps; both follow from the
   rest (no disc above 1 cm/s) by 9.2 tau'. With the
   lattice step set by the velocity scale sqrt(g' H_i), a run takes 10 H_i / (0.05 dx) steps.
 - **Resolution**: the sweep at `SWEEP_CELLS` cells per diameter. The template itself (the
-  paper's tank, 2.4 s, its packing) is run at 4 cells per d and compared with its 6 cells per
+  paper's tank, its duration, its packing) is run at 4 cells per d and compared with its 6 cells per
   d run (`granjax run configs/immersed_water.toml`, read from out/immersed_water/): the
   difference in runout is the sweep's resolution error. The template's packing in the sweep
   tank separates the effect of the tank from that of the packing. The 6 cells per d run in
@@ -79,7 +79,7 @@ PLAN = ((0.03, 1.0, 4), (0.09, 0.3, 4), (0.06, 0.5, 4), (0.09, 0.5, 4), (0.03, 1
         (0.06, 1.0, 4), (0.06, 1.73, 4), (0.03, 3.0, 4), (0.09, 0.8, 4), (0.03, 5.0, 4),
         (0.06, 2.5, 4), (0.03, 4.0, 4), (0.09, 1.2, 4), (0.06, 1.73, 6))
 assert {(length, a) for length, a, _ in PLAN} == set(SWEEP)
-# The template itself (the paper's 38 x 20 cm tank, 2.4 s) at 4 cells per d, beside the
+# The template itself (the paper's 38 x 20 cm tank, its duration) at 4 cells per d, beside the
 # 6 cells per d run of `granjax run configs/immersed_water.toml`: the resolution check in
 # the paper's tank (and, against the sweep-tank run, the effect of the tank).
 PAPER_TANK_NAME = "paper_tank_c4"
@@ -191,7 +191,7 @@ def run_one(column_length: float, a: float, cells: int, runs_dir: Path) -> Path:
 
 def run_check(name: str, runs_dir: Path, tank: tuple[float, float] | None = None) -> Path:
     """The template's column and packing at 4 cells per d, in its own 38 x 20 cm tank for
-    2.4 s or in `tank` for 10 tau' (skipped when its HDF5 exists)."""
+    its duration or in `tank` for 10 tau' (skipped when its HDF5 exists)."""
     path = runs_dir / f"{name}.h5"
     if path.exists():
         return path

@@ -43,6 +43,8 @@ sys.path.insert(0, str(ROOT))
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -116,11 +118,17 @@ def result_row(path: Path) -> dict:
         case, packing, seed = path.stem.rsplit("_", 2)
         radius = fh["radius"][()]
         t = fh["time"][()]
-        front = np.max(fh["frames/position"][:, :, 0] + radius[None], axis=1)
-        length = float(fh.attrs["column_length"])
-        final = front[-1]
+        cfg, _ = collapse.read_collapse_config(
+            Document(tomllib.loads(str(fh.attrs["config_toml"])), source=str(path)))
+        # The continuous deposit's front in every frame (grains that bounce ahead of it,
+        # up to the end wall in the dry runs, do not count), as the final runout is taken.
+        def deposit_front(x):
+            return collapse.deposit_observables(cfg, x, jnp.asarray(radius))[
+                "normalised_runout"]
+
+        front = np.asarray(jax.jit(jax.vmap(deposit_front))(fh["frames/position"][()]))
         # Time for the front to cover 90 % of its final advance: how fast the column flows.
-        advance = (front - front[0]) / max(final - front[0], 1e-12)
+        advance = (front - front[0]) / max(front[-1] - front[0], 1e-12)
         t90 = float(t[np.argmax(advance >= 0.9)])
         speed = np.linalg.norm(fh["frames/velocity"][-1], axis=-1)
         return {
@@ -132,9 +140,17 @@ def result_row(path: Path) -> dict:
             "t90_s": t90, "t90_tau_c": t90 / float(fh.attrs["collapse_time"]),
             "t_end_s": float(t[-1]),
             "moving_at_end": float(np.mean(speed > MOVING_SPEED)),
-            "front_norm": ((front - length) / length).tolist(), "time": t.tolist(),
+            "front_norm": front.tolist(), "time": t.tolist(),
             "wall_s": float(fh.attrs.get("wall_time_s", math.nan)),
         }
+
+
+def mean_error(values: list[float]) -> tuple[float, float]:
+    """Mean and its standard error (sample std / sqrt(n); 0 for one value)."""
+    values = np.asarray(values, float)
+    if values.size < 2:
+        return float(values.mean()), 0.0
+    return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
 
 
 def write_table(rows: list[dict]) -> str:
@@ -153,17 +169,23 @@ def write_table(rows: list[dict]) -> str:
                      f"{r['solid_fraction']:.3f} | {r['runout']:.2f} | {r['height']:.3f} | "
                      f"{r['t90_s']:.2f} | {r['t_end_s']:.2f} | "
                      f"{100 * r['moving_at_end']:.0f} % |")
-    lines += ["", "| case | loose (L_f-L_i)/L_i | dense | dense / loose | loose t_90 [s] "
-              "| dense t_90 [s] |", "|---|---|---|---|---|---|"]
+    lines += ["", "Mean +- standard error over the seeds; the ratio's error from both.", "",
+              "| case | seeds | loose (L_f-L_i)/L_i | dense | dense / loose | loose H_f/L_i "
+              "| dense H_f/L_i | loose t_90 [s] | dense t_90 [s] |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for case in CASES:
         loose = [r for r in rows if r["case"] == case and r["packing"] == "loose"]
         dense = [r for r in rows if r["case"] == case and r["packing"] == "dense"]
         if not loose or not dense:
             continue
-        lr, dr = (np.mean([r["runout"] for r in s]) for s in (loose, dense))
+        (lr, lre), (dr, dre) = (mean_error([r["runout"] for r in s]) for s in (loose, dense))
+        ratio = dr / lr
+        ratio_error = ratio * math.hypot(lre / lr, dre / dr)
+        (lh, lhe), (dh, dhe) = (mean_error([r["height"] for r in s]) for s in (loose, dense))
         lt, dt = (np.mean([r["t90_s"] for r in s]) for s in (loose, dense))
-        lines.append(f"| {case} | {lr:.2f} | {dr:.2f} | {dr / lr:.2f} | {lt:.2f} | "
-                     f"{dt:.2f} |")
+        lines.append(f"| {case} | {len(loose)} | {lr:.2f} +- {lre:.2f} | {dr:.2f} +- {dre:.2f} "
+                     f"| {ratio:.2f} +- {ratio_error:.2f} | {lh:.2f} +- {lhe:.2f} | "
+                     f"{dh:.2f} +- {dhe:.2f} | {lt:.2f} | {dt:.2f} |")
     return "\n".join(lines)
 
 
@@ -177,20 +199,22 @@ def plot(rows: list[dict]) -> Path:
     for ax in axes.flat[len(cases):]:
         ax.set_visible(False)
     for ax, case in zip(axes.flat, cases, strict=False):   # spare panels hidden above
-        for r in rows:
-            if r["case"] != case:
-                continue
-            ax.plot(r["time"], r["front_norm"], color=colours[r["packing"]],
-                    ls="-" if r["seed"] == SEEDS[0] else "--",
-                    label=f"{r['packing']} (phi {r['solid_fraction']:.2f}), seed {r['seed']}")
+        for packing, colour in colours.items():
+            runs = [r for r in rows if r["case"] == case and r["packing"] == packing]
+            phis = [r["solid_fraction"] for r in runs]
+            for k, r in enumerate(runs):
+                label = (f"{packing}, phi {min(phis):.2f}-{max(phis):.2f} "
+                         f"({len(runs)} packings)") if k == 0 else None
+                ax.plot(r["time"], r["front_norm"], color=colour, lw=1.2, alpha=0.85,
+                        label=label)
         ax.set_title(f"A = 1.73 column, {TITLES[case]}", fontsize=9)
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=8, loc="lower right")
     for ax in axes[:, 0]:
-        ax.set_ylabel("(x_f - L_i) / L_i  (leading grain)")
+        ax.set_ylabel("(L_f(t) - L_i) / L_i, continuous deposit")
     path = OUT / "packing_density.png"
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
