@@ -1,8 +1,8 @@
 """Loose against dense columns, dry and immersed: does the initial solid fraction set the runout?
 
 Rondon, Pouliquen & Aussillous (2011) collapsed the same column in a viscous fluid from a
-loose and from a dense packing: the loose column (3D, phi = 0.55) ran out far and fast, the
-dense one (phi = 0.60) about half as far and slowly, because a dense column must dilate to
+loose and from a dense packing: the loose column ran out far and fast, the dense one about
+half as far and slowly (their abstract [P]), because a dense column must dilate to
 flow, which sucks fluid in (negative pore pressure) and holds the grains together until the
 fluid has seeped in. Dry, no fluid has to move, and the difference is much smaller. The
 seed paper's columns are poured (loose); this experiment asks whether granjax's coupled
@@ -11,20 +11,22 @@ packing-to-packing scatter of one runout.
 
 Runs the paper's A = 1.73 column (configs `dry_collapse`, `immersed_water` (1e-3 Pa s,
 inertial), `immersed_eta_1` (0.1 Pa s, viscous) and that one again with the hydrodynamic
-radius 0.9 r instead of 0.8 r ("tight": pore throats of 0.1 d, a less permeable column)) from
-two packings each:
+radius 0.9 r instead of 0.8 r ("tight": pore throats of 0.1 d, a less permeable column)) in
+two packing states:
 
 - **loose**: poured with the scene's friction (mu_p = mu_w = 0.34), phi ~ 0.76 in 2D;
 - **dense**: poured frictionless (`[column].deposition_friction = 0`), phi ~ 0.84, the 2D
   random close packing; the collapse itself then runs with mu_p = 0.34 as the loose one.
 
-over packing seeds `SEEDS`; everything else is the config's (tank, resolution, duration).
+each over the packing seeds `SEEDS` (four: the runout of one packing scatters by 5-15 %);
+everything else is the config's (tank, resolution, duration).
 Each run writes out/packing_density/runs/<name>.h5 and is skipped when that file exists, so
 an interrupted experiment resumes. Outputs: out/packing_density/packing_density.png (the
-front histories, loose against dense, per fluid) and deposits.png, and the table
+fronts of the continuous deposit, loose against dense, per case) and the table
 experiments/packing_density_results.csv, printed as markdown.
 
-    nice -n 10 .venv/bin/python experiments/packing_density.py [--seeds 0 1] [--replot]
+    nice -n 10 .venv/bin/python experiments/packing_density.py [--seeds 0 1 2 3] [--cases ...]
+        [--replot]
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ TITLES = {"dry": "dry", "water": "water, 1e-3 Pa s", "viscous": "0.1 Pa s",
           "tight": "0.1 Pa s, hydrodynamic radius 0.9 r"}
 # Pour friction of each packing state (None: the scene's own, 0.34).
 PACKINGS = {"loose": None, "dense": 0.0}
-SEEDS = (0, 1)
+SEEDS = (0, 1, 2, 3)
 MOVING_SPEED = 0.01          # [m/s]: a disc faster than this in the last frame still moves
 OUT = ROOT / "out" / "packing_density"
 RESULTS = ROOT / "experiments" / "packing_density_results.csv"
