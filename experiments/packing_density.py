@@ -22,7 +22,8 @@ each over the packing seeds `SEEDS` (four: the runout of one packing scatters by
 everything else is the config's (tank, resolution, duration).
 Each run writes out/packing_density/runs/<name>.h5 and is skipped when that file exists, so
 an interrupted experiment resumes. Outputs: out/packing_density/packing_density.png (the
-fronts of the continuous deposit, loose against dense, per case) and the table
+fronts of the continuous deposit, loose against dense, per case), basal_pressure.png (the
+pore pressure at the floor under the column) and the table
 experiments/packing_density_results.csv, printed as markdown.
 
     nice -n 10 .venv/bin/python experiments/packing_density.py [--seeds 0 1 2 3] [--cases ...]
@@ -64,6 +65,7 @@ TITLES = {"dry": "dry", "water": "water, 1e-3 Pa s", "viscous": "0.1 Pa s",
 # Pour friction of each packing state (None: the scene's own, 0.34).
 PACKINGS = {"loose": None, "dense": 0.0}
 SEEDS = (0, 1, 2, 3)
+FLOW_TIME = 1.5             # [s]: the basal pressure is averaged over 0 < t <= this
 MOVING_SPEED = 0.01          # [m/s]: a disc faster than this in the last frame still moves
 OUT = ROOT / "out" / "packing_density"
 RESULTS = ROOT / "experiments" / "packing_density_results.csv"
@@ -115,6 +117,18 @@ def run_one(case: str, packing: str, seed: int) -> Path:
     return path
 
 
+def basal_pressure(fh) -> np.ndarray | None:
+    """Mean fluid pressure [Pa] (excess over the fluid at rest, c_s^2 (rho - rho_f)) on the
+    two node rows next to the floor under the back half of the column, x < L_i / 2, per
+    frame: where Rondon et al. measured the pore pressure. None for a dry run."""
+    if "frames/fluid_pressure" not in fh:
+        return None
+    pressure = fh["frames/fluid_pressure"]                    # (F, nx, ny), interior nodes
+    dx = float(fh.attrs["tank"][0]) / pressure.shape[1]
+    back_half = int(0.5 * float(fh.attrs["column_length"]) / dx)
+    return np.asarray(pressure[:, :back_half, :2]).mean(axis=(1, 2))
+
+
 def result_row(path: Path) -> dict:
     with io.open_results(path) as fh:
         case, packing, seed = path.stem.rsplit("_", 2)
@@ -133,6 +147,8 @@ def result_row(path: Path) -> dict:
         advance = (front - front[0]) / max(front[-1] - front[0], 1e-12)
         t90 = float(t[np.argmax(advance >= 0.9)])
         speed = np.linalg.norm(fh["frames/velocity"][-1], axis=-1)
+        p_base = basal_pressure(fh)
+        flowing = (t > 0) & (t <= FLOW_TIME)
         return {
             "name": path.stem, "case": case, "packing": packing, "seed": int(seed[4:]),
             "discs": int(radius.shape[0]), "solid_fraction": float(fh.attrs["solid_fraction"]),
@@ -143,6 +159,8 @@ def result_row(path: Path) -> dict:
             "t_end_s": float(t[-1]),
             "moving_at_end": float(np.mean(speed > MOVING_SPEED)),
             "front_norm": front.tolist(), "time": t.tolist(),
+            "p_base": None if p_base is None else p_base.tolist(),
+            "p_base_mean": math.nan if p_base is None else float(np.mean(p_base[flowing])),
             "wall_s": float(fh.attrs.get("wall_time_s", math.nan)),
         }
 
@@ -157,7 +175,8 @@ def mean_error(values: list[float]) -> tuple[float, float]:
 
 def write_table(rows: list[dict]) -> str:
     keys = ["name", "case", "packing", "seed", "discs", "solid_fraction", "a", "runout",
-            "height", "t90_s", "t90_tau_c", "t_end_s", "moving_at_end", "wall_s"]
+            "height", "t90_s", "t90_tau_c", "t_end_s", "moving_at_end", "p_base_mean",
+            "wall_s"]
     with RESULTS.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
@@ -165,16 +184,20 @@ def write_table(rows: list[dict]) -> str:
             writer.writerow({k: (f"{row[k]:.4g}" if isinstance(row[k], float) else row[k])
                              for k in keys})
     lines = ["| case | packing | seed | discs | phi | (L_f-L_i)/L_i | H_f/L_i | t_90 [s] "
-             "| t_end [s] | moving at end |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| t_end [s] | moving at end | basal p [Pa] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['case']} | {r['packing']} | {r['seed']} | {r['discs']} | "
                      f"{r['solid_fraction']:.3f} | {r['runout']:.2f} | {r['height']:.3f} | "
                      f"{r['t90_s']:.2f} | {r['t_end_s']:.2f} | "
-                     f"{100 * r['moving_at_end']:.0f} % |")
+                     f"{100 * r['moving_at_end']:.0f} % | "
+                     + ("-" if math.isnan(r["p_base_mean"]) else f"{r['p_base_mean']:+.1f}")
+                     + " |")
     lines += ["", "Mean +- standard error over the seeds; the ratio's error from both.", "",
               "| case | seeds | loose (L_f-L_i)/L_i | dense | dense / loose | loose H_f/L_i "
-              "| dense H_f/L_i | loose t_90 [s] | dense t_90 [s] |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| dense H_f/L_i | loose t_90 [s] | dense t_90 [s] | loose basal p [Pa] "
+              "| dense basal p [Pa] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in CASES:
         loose = [r for r in rows if r["case"] == case and r["packing"] == "loose"]
         dense = [r for r in rows if r["case"] == case and r["packing"] == "dense"]
@@ -185,9 +208,13 @@ def write_table(rows: list[dict]) -> str:
         ratio_error = ratio * math.hypot(lre / lr, dre / dr)
         (lh, lhe), (dh, dhe) = (mean_error([r["height"] for r in s]) for s in (loose, dense))
         lt, dt = (np.mean([r["t90_s"] for r in s]) for s in (loose, dense))
+        (lp, lpe), (dp, dpe) = (mean_error([r["p_base_mean"] for r in s])
+                                for s in (loose, dense))
+        pressure = ("| - | - |" if math.isnan(lp)
+                    else f"| {lp:+.1f} +- {lpe:.1f} | {dp:+.1f} +- {dpe:.1f} |")
         lines.append(f"| {case} | {len(loose)} | {lr:.2f} +- {lre:.2f} | {dr:.2f} +- {dre:.2f} "
                      f"| {ratio:.2f} +- {ratio_error:.2f} | {lh:.2f} +- {lhe:.2f} | "
-                     f"{dh:.2f} +- {dhe:.2f} | {lt:.2f} | {dt:.2f} |")
+                     f"{dh:.2f} +- {dhe:.2f} | {lt:.2f} | {dt:.2f} " + pressure)
     return "\n".join(lines)
 
 
@@ -221,6 +248,35 @@ def plot(rows: list[dict]) -> Path:
     return path
 
 
+def plot_pressure(rows: list[dict]) -> Path | None:
+    """Basal pore pressure against time, loose against dense, per immersed case."""
+    cases = [c for c in CASES if any(r["case"] == c and r["p_base"] is not None
+                                     for r in rows)]
+    if not cases:
+        return None
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.3 * len(cases), 3.4),
+                             constrained_layout=True, squeeze=False)
+    colours = {"loose": "tab:orange", "dense": "tab:blue"}
+    for ax, case in zip(axes[0], cases, strict=True):
+        for packing, colour in colours.items():
+            runs = [r for r in rows if r["case"] == case and r["packing"] == packing]
+            for k, r in enumerate(runs):
+                ax.plot(r["time"], r["p_base"], color=colour, lw=1.1, alpha=0.85,
+                        label=f"{packing} ({len(runs)} packings)" if k == 0 else None)
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.axvspan(0.0, FLOW_TIME, color="0.9", zorder=0)
+        ax.set_xlim(0.0, 3.0)
+        ax.set_title(TITLES[case], fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0, 0].set_ylabel("pore pressure at the floor, x < L_i / 2 [Pa]")
+    path = OUT / "basal_pressure.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
@@ -242,7 +298,7 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no runs under {OUT / 'runs'}: run without --replot first")
     print(write_table(rows))
-    print(f"figure: {plot(rows)}")
+    print(f"figures: {plot(rows)}, {plot_pressure(rows)}")
 
 
 if __name__ == "__main__":
