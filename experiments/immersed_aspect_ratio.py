@@ -61,6 +61,7 @@ import numpy as np  # noqa: E402
 
 from granjax import io, simulate  # noqa: E402
 from granjax.config import Document  # noqa: E402
+from granjax.inverse.sweep import toml_text  # noqa: E402
 from granjax.scenes import collapse  # noqa: E402
 
 TEMPLATE = ROOT / "configs" / "immersed_water.toml"
@@ -136,22 +137,6 @@ def scene_document(column_length: float, a: float, cells: int, out_dir: Path) ->
     data["run"] = {"duration": RUN_TIME * math.sqrt(height / reduced_gravity(data)),
                    "frames": 20, "out_dir": str(out_dir)}
     return Document(data, source=f"immersed_aspect_ratio {name}")
-
-
-def toml_text(data: dict) -> str:
-    """The document as TOML (tables of scalars), stored in the HDF5 like `granjax run` does."""
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        return repr(v)
-    lines = []
-    for table, entries in data.items():
-        lines.append(f"[{table}]")
-        lines += [f"{k} = {value(v)}" for k, v in entries.items()]
-        lines.append("")
-    return "\n".join(lines)
 
 
 def planned_cost(column_length: float, a: float, cells: int,

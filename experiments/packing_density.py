@@ -53,6 +53,7 @@ import numpy as np  # noqa: E402
 
 from granjax import io, simulate  # noqa: E402
 from granjax.config import Document  # noqa: E402
+from granjax.inverse.sweep import toml_text  # noqa: E402
 from granjax.scenes import collapse  # noqa: E402
 
 CASES = {"dry": "dry_collapse", "water": "immersed_water", "viscous": "immersed_eta_1",
@@ -85,20 +86,6 @@ def scene_data(case: str, packing: str, seed: int) -> dict:
     data["run"]["out_dir"] = str(OUT / "runs")
     data.get("fluid", {}).update(FLUID_CHANGES.get(case, {}))
     return data
-
-
-def toml_text(data: dict) -> str:
-    """The document as TOML (tables of scalars), stored in the HDF5 as `granjax run` does."""
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        return repr(v)
-    lines = []
-    for table, entries in data.items():
-        lines += [f"[{table}]"] + [f"{k} = {value(v)}" for k, v in entries.items()] + [""]
-    return "\n".join(lines)
 
 
 def run_one(case: str, packing: str, seed: int) -> Path:
