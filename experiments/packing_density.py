@@ -51,7 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from granjax import io, simulate  # noqa: E402
+from granjax import analysis, io, simulate  # noqa: E402
 from granjax.config import Document  # noqa: E402
 from granjax.inverse.sweep import toml_text  # noqa: E402
 from granjax.scenes import collapse  # noqa: E402
@@ -104,18 +104,6 @@ def run_one(case: str, packing: str, seed: int) -> Path:
     return path
 
 
-def basal_pressure(fh) -> np.ndarray | None:
-    """Mean fluid pressure [Pa] (excess over the fluid at rest, c_s^2 (rho - rho_f)) on the
-    two node rows next to the floor under the back half of the column, x < L_i / 2, per
-    frame: where Rondon et al. measured the pore pressure. None for a dry run."""
-    if "frames/fluid_pressure" not in fh:
-        return None
-    pressure = fh["frames/fluid_pressure"]                    # (F, nx, ny), interior nodes
-    dx = float(fh.attrs["tank"][0]) / pressure.shape[1]
-    back_half = int(0.5 * float(fh.attrs["column_length"]) / dx)
-    return np.asarray(pressure[:, :back_half, :2]).mean(axis=(1, 2))
-
-
 def result_row(path: Path) -> dict:
     with io.open_results(path) as fh:
         case, packing, seed = path.stem.rsplit("_", 2)
@@ -134,7 +122,8 @@ def result_row(path: Path) -> dict:
         advance = (front - front[0]) / max(front[-1] - front[0], 1e-12)
         t90 = float(t[np.argmax(advance >= 0.9)])
         speed = np.linalg.norm(fh["frames/velocity"][-1], axis=-1)
-        p_base = basal_pressure(fh)
+        # Where Rondon et al. measured it: the floor under the back half of the column.
+        p_base = analysis.basal_pore_pressure(fh)
         flowing = (t > 0) & (t <= FLOW_TIME)
         return {
             "name": path.stem, "case": case, "packing": packing, "seed": int(seed[4:]),

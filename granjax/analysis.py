@@ -25,6 +25,10 @@ recovered from the recorded masses and radii, and d is the mean diameter (the pa
 (mu(I), mu(I_v), mu(K), mu_T(G_T)) on the same samples with their residuals overall and per
 viscosity, next to the paper's (mu_c, mu_F, G_0) = (0.34, 0.7, 0.054), as markdown and CSV, and
 an HDF5 of the per-RVE samples. It is what `granjax analyse` runs.
+
+`basal_pore_pressure` reads the recorded fluid pressure at the floor under a column, where
+Rondon et al. (2011) measured the pore pressure of loose and dense collapses
+(`experiments/packing_density.md`, `tests/test_pore_pressure.py`).
 """
 
 from __future__ import annotations
@@ -95,6 +99,19 @@ class RunInfo:
         if self.viscosity == 0:
             return "dry"
         return rf"$\eta_f$ = {10 * self.viscosity:g} g/(cm s)"
+
+
+def basal_pore_pressure(fh: h5py.File, x_max: float | None = None, rows: int = 2
+                        ) -> np.ndarray | None:
+    """Mean fluid pressure [Pa] per frame (excess over the fluid at rest, c_s^2 (rho - rho_f))
+    on the `rows` node rows next to the floor for x < `x_max` [m] (default: half the initial
+    column, which stays under grains while the column collapses). None for a dry run."""
+    if "frames/fluid_pressure" not in fh:
+        return None
+    pressure = fh["frames/fluid_pressure"]                    # (F, nx, ny), interior nodes
+    dx = float(fh.attrs["tank"][0]) / pressure.shape[1]
+    x_max = 0.5 * float(fh.attrs["column_length"]) if x_max is None else x_max
+    return np.asarray(pressure[:, :max(1, int(x_max / dx)), :rows]).mean(axis=(1, 2))
 
 
 def _dataset(fh: h5py.File, path: str, name: str) -> np.ndarray | h5py.Dataset:
