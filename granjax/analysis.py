@@ -108,10 +108,11 @@ def basal_pore_pressure(fh: h5py.File, x_max: float | None = None, rows: int = 2
     column, which stays under grains while the column collapses). None for a dry run."""
     if "frames/fluid_pressure" not in fh:
         return None
-    pressure = fh["frames/fluid_pressure"]                    # (F, nx, ny), interior nodes
+    pressure = fh["frames/fluid_pressure"]              # (F, nx, ny[, nz]), interior nodes
     dx = float(fh.attrs["tank"][0]) / pressure.shape[1]
     x_max = 0.5 * float(fh.attrs["column_length"]) if x_max is None else x_max
-    return np.asarray(pressure[:, :max(1, int(x_max / dx)), :rows]).mean(axis=(1, 2))
+    floor = np.asarray(pressure[:, :max(1, int(x_max / dx)), :rows])  # 3D: the whole depth
+    return floor.mean(axis=tuple(range(1, floor.ndim)))
 
 
 def _dataset(fh: h5py.File, path: str, name: str) -> np.ndarray | h5py.Dataset:
