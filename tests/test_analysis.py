@@ -169,3 +169,28 @@ def test_missing_corrupt_or_incomplete_files_are_one_line_errors(tmp_path, capsy
     assert cli.main(["analyse", str(tmp_path / "nope.h5"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "results file not found" in err
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_basal_pore_pressure_averages_the_floor_rows_under_the_back_half(tmp_path, dim):
+    """p = 10 Pa x/m + 1000 Pa y/m on a 40 x 20 (x 3) interior grid of a 0.4 m tank with a
+    0.1 m column: the default region is the 5 nodes x < 0.05 m of the two lowest rows, whose
+    mean is 10 Pa * 0.025 m / m + 1000 Pa * 0.01 m / m (node centres), in each frame."""
+    shape = (40, 20) + ((3,) if dim == 3 else ())
+    dx = 0.4 / shape[0]
+    axes = np.meshgrid(*[(np.arange(n) + 0.5) * dx for n in shape], indexing="ij")
+    field = 10.0 * axes[0] + 1000.0 * axes[1]
+    path = tmp_path / "run.h5"
+    with io.atomic_h5(path) as fh:
+        fh["frames/fluid_pressure"] = np.stack([field, 2.0 * field]).astype(np.float32)
+        fh.attrs["tank"] = np.array([0.4, 0.2] + ([0.03] if dim == 3 else []))
+        fh.attrs["column_length"] = 0.1
+    with io.open_results(path) as fh:
+        basal = analysis.basal_pore_pressure(fh)
+    expected = 10.0 * 0.025 + 1000.0 * 0.01
+    np.testing.assert_allclose(basal, [expected, 2.0 * expected], rtol=1e-6)
+    dry = tmp_path / "dry.h5"
+    with io.atomic_h5(dry) as fh:
+        fh.attrs["tank"] = np.array([0.4, 0.2])
+    with io.open_results(dry) as fh:
+        assert analysis.basal_pore_pressure(fh) is None
