@@ -121,8 +121,12 @@ def result_row(path: Path) -> dict:
         advance = (front - front[0]) / max(front[-1] - front[0], 1e-12)
         t90 = float(t[np.argmax(advance >= 0.9)])
         speed = np.linalg.norm(fh["frames/velocity"][-1], axis=-1)
-        # Where Rondon et al. measured it: the floor under the back half of the column.
+        # Where Rondon et al. measured it: the floor under the back half of the column;
+        # averaged over every lattice step of each frame interval where the run recorded
+        # it (the lattice's sound waves average out), and as sampled at the frames' instants.
         p_base = analysis.basal_pore_pressure(fh)
+        p_sampled = analysis.basal_pore_pressure(fh, mean=False)
+        time_averaged = "frames/fluid_pressure_mean" in fh
         flowing = (t > 0) & (t <= FLOW_TIME)
         return {
             "name": path.stem, "case": case, "packing": packing, "seed": int(seed[4:]),
@@ -136,6 +140,10 @@ def result_row(path: Path) -> dict:
             "front_norm": front.tolist(), "time": t.tolist(),
             "p_base": None if p_base is None else p_base.tolist(),
             "p_base_mean": math.nan if p_base is None else float(np.mean(p_base[flowing])),
+            "p_base_sampled_mean": (math.nan if p_sampled is None
+                                    else float(np.mean(p_sampled[flowing]))),
+            "p_base_time_averaged": int(time_averaged),
+            "p_sampled": None if p_sampled is None else p_sampled.tolist(),
             "wall_s": float(fh.attrs.get("wall_time_s", math.nan)),
         }
 
@@ -151,7 +159,7 @@ def mean_error(values: list[float]) -> tuple[float, float]:
 def write_table(rows: list[dict]) -> str:
     keys = ["name", "case", "packing", "seed", "discs", "solid_fraction", "a", "runout",
             "height", "t90_s", "t90_tau_c", "t_end_s", "moving_at_end", "p_base_mean",
-            "wall_s"]
+            "p_base_sampled_mean", "p_base_time_averaged", "wall_s"]
     io.write_csv(RESULTS, rows, fieldnames=keys, float_format=".4g")
     lines = ["| case | packing | seed | discs | phi | (L_f-L_i)/L_i | H_f/L_i | t_90 [s] "
              "| t_end [s] | moving at end | basal p [Pa] |",
@@ -233,10 +241,15 @@ def plot_pressure(rows: list[dict]) -> Path | None:
             for k, r in enumerate(runs):
                 ax.plot(r["time"], r["p_base"], color=colour, lw=1.1, alpha=0.85,
                         label=f"{packing} ({len(runs)} packings)" if k == 0 else None)
+                if r["p_base_time_averaged"]:   # the same runs' instants, for contrast
+                    ax.plot(r["time"], r["p_sampled"], color=colour, lw=0.5, alpha=0.35,
+                            ls=":", label="at the frames' instants" if k == 0 else None)
         ax.axhline(0.0, color="k", lw=0.6)
         ax.axvspan(0.0, FLOW_TIME, color="0.9", zorder=0)
         ax.set_xlim(0.0, 3.0)
-        ax.set_title(TITLES[case], fontsize=9)
+        averaged = any(r["p_base_time_averaged"] for r in rows if r["case"] == case)
+        ax.set_title(TITLES[case] + (", mean over each frame interval" if averaged else ""),
+                     fontsize=9)
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -101,14 +101,22 @@ class RunInfo:
         return rf"$\eta_f$ = {10 * self.viscosity:g} g/(cm s)"
 
 
-def basal_pore_pressure(fh: h5py.File, x_max: float | None = None, rows: int = 2
-                        ) -> np.ndarray | None:
-    """Mean fluid pressure [Pa] per frame (excess over the fluid at rest, c_s^2 (rho - rho_f))
-    on the `rows` node rows next to the floor for x < `x_max` [m] (default: half the initial
-    column, which stays under grains while the column collapses). None for a dry run."""
-    if "frames/fluid_pressure" not in fh:
+def basal_pore_pressure(fh: h5py.File, x_max: float | None = None, rows: int = 2, *,
+                        mean: bool = True) -> np.ndarray | None:
+    """Fluid pressure [Pa] per frame (excess over the fluid at rest, c_s^2 (rho - rho_f)),
+    averaged over the `rows` node rows next to the floor for x < `x_max` [m] (default: half
+    the initial column, which stays under grains while the column collapses). None for a dry
+    run.
+
+    `mean`: the pressure averaged over every lattice step of each frame interval
+    (`frames/fluid_pressure_mean`, where the run recorded it), in which the lattice's sound
+    waves average out; else (or for a file without it) the pressure at the frame's instant.
+    """
+    key = "frames/fluid_pressure_mean" if mean and "frames/fluid_pressure_mean" in fh \
+        else "frames/fluid_pressure"
+    if key not in fh:
         return None
-    pressure = fh["frames/fluid_pressure"]              # (F, nx, ny[, nz]), interior nodes
+    pressure = fh[key]                                  # (F, nx, ny[, nz]), interior nodes
     dx = float(fh.attrs["tank"][0]) / pressure.shape[1]
     x_max = 0.5 * float(fh.attrs["column_length"]) if x_max is None else x_max
     floor = np.asarray(pressure[:, :max(1, int(x_max / dx)), :rows])  # 3D: the whole depth

@@ -128,7 +128,15 @@ class UnitsReport:
             "Reynolds number": f"{self.reynolds:.5g}",
             "dx [m]": f"{self.dx:.4g}",
             "dt [s]": f"{self.dt:.4g}",
+            # The weakly compressible lattice's own sound speed, dx / (sqrt(3) dt): its
+            # pressure waves travel at this, not at the real fluid's.
+            "sound speed [m/s]": f"{self.sound_speed:.4g}",
         }
+
+    @property
+    def sound_speed(self) -> float:
+        """The lattice's speed of sound in SI [m/s]."""
+        return math.sqrt(CS2) * self.dx / self.dt
 
 
 def check_units(units: LatticeUnits, kinematic_viscosity: float, velocity: float,

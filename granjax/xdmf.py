@@ -109,8 +109,9 @@ def fluid_grid(fh: h5py.File) -> dict | None:
     Fluid scenes store `frames/velocity` (frame, D, *grid) and `frames/density` over the
     whole lattice, wall layers included, node spacing `units.dx`: node i sits at
     (i - 1/2) dx on walled axes and (i + 1/2) dx on periodic ones. Immersed collapses store
-    `frames/fluid_velocity` and `frames/fluid_pressure` on the interior nodes only, which
-    tile the tank: dx = tank length / nodes along x, node i at (i + 1/2) dx.
+    `frames/fluid_velocity`, `frames/fluid_pressure` (and its frame-interval mean
+    `frames/fluid_pressure_mean`) on the interior nodes only, which tile the tank:
+    dx = tank length / nodes along x, node i at (i + 1/2) dx.
     """
     frames = fh.get("frames")
     if frames is None:
@@ -122,7 +123,9 @@ def fluid_grid(fh: h5py.File) -> dict | None:
             raise ConfigError(f"{fh.filename}: fluid frames without the 'tank' attribute")
         dx = float(np.atleast_1d(fh.attrs["tank"])[0]) / shape[0]
         origin = [0.5 * dx] * len(shape)
-        scalars = {"pressure": frames["fluid_pressure"]} if "fluid_pressure" in frames else {}
+        scalars = {name: frames[key] for name, key in
+                   (("pressure", "fluid_pressure"), ("mean_pressure", "fluid_pressure_mean"))
+                   if key in frames}
     elif "velocity" in frames and "position" not in frames and "units" in fh:
         velocity = frames["velocity"]
         shape = velocity.shape[2:]

@@ -27,7 +27,9 @@ def test_velocity_scaling_sets_mach_and_report():
     assert math.isclose(report.grid_reynolds, 0.05 / report.lattice_viscosity, rel_tol=1e-12)
     assert math.isclose(report.reynolds, 1e4, rel_tol=1e-12)
     assert set(report.as_text()) >= {"tau", "lattice viscosity [lu]", "Mach number",
-                                     "grid Reynolds number"}
+                                     "grid Reynolds number", "sound speed [m/s]"}
+    # the lattice's sound speed: the velocity scale over the Mach number
+    assert math.isclose(report.sound_speed, 0.1 / report.mach, rel_tol=1e-12)
 
 
 def test_tau_at_or_below_one_half_is_refused_naming_the_field():

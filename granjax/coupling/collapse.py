@@ -16,6 +16,11 @@ reading the `[fluid]` table:
     magic_parameter      TRT's Lambda (3/16: half-way walls exact for Poiseuille flow); a
                          smaller one raises the PSM drag of a packing's pore throats near
                          tau = 1/2 (experiments/psm_array_resolution.md); ignored by BGK
+    mean_pressure        also record `frames/fluid_pressure_mean`, the pressure averaged over
+                         every lattice step of each frame interval (true): the weakly
+                         compressible lattice carries sound waves at its own c_s (a few m/s,
+                         reported), standing in the tank with periods of ~0.1 s, and a
+                         pressure sampled once per frame is mostly those waves in water
 
 The lattice time step follows from the velocity scale (acoustic scaling: the Mach number is
 what limits it); the DEM takes the smallest whole number of substeps that keeps its own
@@ -39,6 +44,8 @@ from granjax.coupling.coupled import (
     CoupledState,
     CouplingStatic,
     make_coupled,
+    mean_density_deviation,
+    restart_mean_density,
     tank_lattice,
 )
 from granjax.dem.model import DEMStatic, make_reallocate
@@ -72,6 +79,7 @@ class FluidConfig:
     smagorinsky_constant: float
     hydrodynamic_radius_ratio: float | None
     magic_parameter: float
+    mean_pressure: bool = True
 
 
 def read_fluid_config(doc: Document) -> FluidConfig:
@@ -89,6 +97,7 @@ def read_fluid_config(doc: Document) -> FluidConfig:
                                              hi=1.0),
         magic_parameter=sec.number("magic_parameter", MAGIC_POISEUILLE, lo=0.0, lo_open=True,
                                    hi=1.0),
+        mean_pressure=sec.boolean("mean_pressure", True),
     )
     sec.finish()
     return cfg
@@ -157,8 +166,10 @@ def lattice_units(cfg, fluid: FluidConfig, g: float, height: float, source: str 
     return dx, box, units, report
 
 
-def build_immersed(scene, fluid: FluidConfig, source: str = "config") -> ImmersedScene:
-    """Lattice, units and coupled step for a built dry `CollapseScene` and a `[fluid]`."""
+def build_immersed(scene, fluid: FluidConfig, source: str = "config", *,
+                   mean_density: bool = False) -> ImmersedScene:
+    """Lattice, units and coupled step for a built dry `CollapseScene` and a `[fluid]`;
+    `mean_density`: the state also sums the density for time-averaged pressure frames."""
     cfg = scene.config
     dim = cfg.dimension
     g = float(-np.asarray(scene.params.gravity)[1])
@@ -182,14 +193,15 @@ def build_immersed(scene, fluid: FluidConfig, source: str = "config") -> Immerse
         dem=scene.params, fluid_density=jnp.asarray(fluid.density, cfg.dtype))
     return ImmersedScene(fluid_static=fluid_static, dem_static=dem_static, coupling=coupling,
                          units=units, units_report=report, params=params,
-                         state=init(params, scene.state), step=step)
+                         state=init(params, scene.state, mean_density=mean_density),
+                         step=step)
 
 
 def immersed_parts(scene, parts, fluid: FluidConfig, source: str = "config"):
     """Turn the dry collapse's SimulationParts into coupled ones (see module docstring)."""
     from granjax.scenes.collapse import SimulationParts
 
-    imm = build_immersed(scene, fluid, source)
+    imm = build_immersed(scene, fluid, source, mean_density=fluid.mean_pressure)
     fluid_static, dem_static, units = imm.fluid_static, imm.dem_static, imm.units
     shape, layers = fluid_static.shape, imm.coupling.wall_layers
     step, params, state, report = imm.step, imm.params, imm.state, imm.units_report
@@ -202,8 +214,11 @@ def immersed_parts(scene, parts, fluid: FluidConfig, source: str = "config"):
         f = streamed_populations(fluid_static, p.fluid, s.fluid)
         rho, u = macroscopic(fluid_static.lattice, f, None, zero_centred=True)
         out["fluid_velocity"] = units.velocity_to_si(u[(slice(None),) + interior])
-        out["fluid_pressure"] = units.pressure_to_si(
-            fluid_static.lattice.cs2 * (rho[interior] - 1.0))
+        cs2 = fluid_static.lattice.cs2
+        out["fluid_pressure"] = units.pressure_to_si(cs2 * (rho[interior] - 1.0))
+        if s.density_sum is not None:
+            mean = mean_density_deviation(s, (rho - 1.0).astype(s.density_sum.dtype))
+            out["fluid_pressure_mean"] = units.pressure_to_si(cs2 * mean[interior])
         out["hydrodynamic_force"] = s.hydro_force
         return out
 
@@ -212,7 +227,10 @@ def immersed_parts(scene, parts, fluid: FluidConfig, source: str = "config"):
     def reallocate(s: CoupledState, extra: int) -> CoupledState:
         return dataclasses.replace(s, dem=reallocate_dem(s.dem, extra))
 
-    run_chunk = jax.jit(lambda p, s, n: scan_steps(step, p, s, n), static_argnums=2)
+    # Each chunk is one frame interval: its time average starts afresh (also when an
+    # overflowing chunk is replayed from its first state).
+    run_chunk = jax.jit(lambda p, s, n: scan_steps(step, p, restart_mean_density(s), n),
+                        static_argnums=2)
     advance = make_advance(run_chunk, reallocate, lambda s: s.dem.neighbours)
 
     rep = dict(parts.report)

@@ -104,12 +104,37 @@ class CoupledParams:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class CoupledState:
-    """Fluid populations, DEM state, and the last hydrodynamic force [N] and torque [N m]."""
+    """Fluid populations, DEM state, and the last hydrodynamic force [N] and torque [N m].
+
+    `density_sum` and `density_samples` are kept only by a run that records the fluid
+    pressure averaged over time (`init(..., mean_density=True)`; None otherwise, so neither
+    the differentiable driver nor a sweep carries them): the sum, over the lattice steps
+    since the last `restart_mean_density`, of each step's pre-collision density deviation
+    rho - 1 [lu] (grid shape), and how many steps it holds.
+    """
 
     fluid: FluidState
     dem: DEMState
     hydro_force: jax.Array
     hydro_torque: jax.Array
+    density_sum: jax.Array | None = None
+    density_samples: jax.Array | None = None
+
+
+def restart_mean_density(state: CoupledState) -> CoupledState:
+    """Empty the time average of the density (a no-op for a state that keeps none)."""
+    if state.density_sum is None:
+        return state
+    return dataclasses.replace(state, density_sum=jnp.zeros_like(state.density_sum),
+                               density_samples=jnp.zeros_like(state.density_samples))
+
+
+def mean_density_deviation(state: CoupledState, instantaneous: jax.Array) -> jax.Array:
+    """rho - 1 [lu] averaged over the steps since the last restart; `instantaneous` (the
+    current rho - 1) where no step has been summed yet (the first frame of a run)."""
+    samples = state.density_samples
+    mean = state.density_sum / jnp.maximum(samples, 1).astype(state.density_sum.dtype)
+    return jnp.where(samples > 0, mean, instantaneous)
 
 
 def tank_lattice(box: tuple[float, ...], dx: float, walled: tuple[bool, ...]
@@ -153,7 +178,9 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
                  static: CouplingStatic) -> tuple[Callable, Callable]:
     """Build `(init, step)` for a coupled scene.
 
-    init(params, dem_state, rho=None, u=None) -> CoupledState (fluid at rest by default).
+    init(params, dem_state, rho=None, u=None, mean_density=False) -> CoupledState (fluid at
+      rest by default; with `mean_density` the state also sums the density over the steps,
+      for time-averaged pressure frames).
     step(params, state) -> CoupledState: one lattice step and `substeps` DEM steps.
     """
     if not math.isclose(dem_static.dt * static.substeps, static.dt, rel_tol=1e-9):
@@ -178,7 +205,8 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         return (-params.fluid_density * volume[:, None] * params.dem.gravity[None, :]).astype(
             dem_state.position.dtype)
 
-    def init(params: CoupledParams, dem_state: DEMState, rho=None, u=None) -> CoupledState:
+    def init(params: CoupledParams, dem_state: DEMState, rho=None, u=None,
+             mean_density: bool = False) -> CoupledState:
         n_ang = 1 if dim == 2 else 3
         # The first half kick uses the stored force: it must already hold the buoyancy.
         dem_state = dataclasses.replace(dem_state,
@@ -187,7 +215,9 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
             fluid=fluid_init(params.fluid, rho, u), dem=dem_state,
             hydro_force=jnp.zeros_like(dem_state.position),
             hydro_torque=jnp.zeros((dem_state.position.shape[0], n_ang),
-                                   dem_state.position.dtype))
+                                   dem_state.position.dtype),
+            density_sum=jnp.zeros(grid, dtype) if mean_density else None,
+            density_samples=jnp.zeros((), jnp.int32) if mean_density else None)
 
     def imprint(dem_state: DEMState):
         position_lu = static.node_coordinates(dem_state.position.astype(dtype))
@@ -223,7 +253,7 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         m_nodes = m.reshape(m.shape[0], -1)[:, fp.node]                          # (K, N, S)
         stencil_momentum = momentum_to_solid_from_moments(
             form, m_nodes, gamma[fp.node], u_solid[:, fp.node], tau0, smagorinsky, body)
-        return f_post, stencil_momentum
+        return f_post, stencil_momentum, m[0]
 
     def step(params: CoupledParams, state: CoupledState) -> CoupledState:
         dem_state = state.dem
@@ -231,7 +261,8 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
         with jax.named_scope("imprint"):
             fp, gamma, gamma_sum, u_solid = imprint(dem_state)
         with jax.named_scope("fluid"):
-            f_new, stencil_momentum = fluid_step(params, state.fluid.f, fp, gamma, u_solid)
+            f_new, stencil_momentum, drho = fluid_step(params, state.fluid.f, fp, gamma,
+                                                       u_solid)
         with jax.named_scope("hydrodynamic_force"):
             force_lu, torque_lu = particle_force_torque(fp, stencil_momentum, gamma_sum)
         force_unit, torque_unit = unit_factors(static, dem_static, params.fluid_density)
@@ -245,8 +276,12 @@ def make_coupled(fluid_static: FluidStatic, dem_static: DEMStatic,
 
         with jax.named_scope("dem"):
             dem_state = jax.lax.scan(substep, dem_state, None, length=static.substeps)[0]
+        density_sum, samples = state.density_sum, state.density_samples
+        if density_sum is not None:   # static: only a run that records the mean pressure
+            density_sum, samples = density_sum + drho.astype(density_sum.dtype), samples + 1
         return CoupledState(fluid=FluidState(f=f_new), dem=dem_state, hydro_force=hydro_force,
-                            hydro_torque=hydro_torque)
+                            hydro_torque=hydro_torque, density_sum=density_sum,
+                            density_samples=samples)
 
     return init, step
 

@@ -52,6 +52,7 @@ from granjax.coupling.collapse import (
     build_immersed,
     immersed_parts,
     read_fluid_config,
+    restart_mean_density,
 )
 from granjax.dem.model import DEMStatic
 from granjax.dem.neighbours import (
@@ -385,7 +386,9 @@ def build_sweep(cfg: SweepConfig, devices: Sequence[Any] | None = None, *,
         lambda x: jnp.broadcast_to(x, (len(values),) + jnp.shape(x)), parts.state)
     dem_static = dataclasses.replace(probe.dem_static, batch_axis=axis)
     batched_step = jax.vmap(parts.step, axis_name=BATCH_AXIS)
-    run_chunk = jax.jit(lambda p, s, n: scan_steps(batched_step, p, s, n), static_argnums=2)
+    # A chunk is a frame interval, as in `granjax run`: its mean pressure starts afresh.
+    run_chunk = jax.jit(lambda p, s, n: scan_steps(batched_step, p, restart_mean_density(s), n),
+                        static_argnums=2)
     return BatchedSweep(config=cfg, members=members, member_texts=texts, step=parts.step,
                         batched_step=batched_step, run_chunk=run_chunk,
                         params=shard_batch(params, mesh), state=shard_batch(state, mesh),
