@@ -127,6 +127,12 @@ def result_row(path: Path) -> dict:
         p_base = analysis.basal_pore_pressure(fh)
         p_sampled = analysis.basal_pore_pressure(fh, mean=False)
         time_averaged = "frames/fluid_pressure_mean" in fh
+        # The tank's slowest standing sound wave, period 2 L / c_s with the lattice's own
+        # sound speed c_s = dx / (sqrt(3) dt): the frame means still carry it.
+        report = fh["report"].attrs
+        acoustic_period = (math.nan if "fluid dx [m]" not in report else
+                           2.0 * float(fh.attrs["tank"][0]) * math.sqrt(3.0)
+                           * float(report["fluid dt [s]"]) / float(report["fluid dx [m]"]))
         flowing = (t > 0) & (t <= FLOW_TIME)
         return {
             "name": path.stem, "case": case, "packing": packing, "seed": int(seed[4:]),
@@ -143,6 +149,7 @@ def result_row(path: Path) -> dict:
             "p_base_sampled_mean": (math.nan if p_sampled is None
                                     else float(np.mean(p_sampled[flowing]))),
             "p_base_time_averaged": int(time_averaged),
+            "acoustic_period_s": acoustic_period,
             "p_sampled": None if p_sampled is None else p_sampled.tolist(),
             "wall_s": float(fh.attrs.get("wall_time_s", math.nan)),
         }
@@ -154,6 +161,16 @@ def mean_error(values: list[float]) -> tuple[float, float]:
     if values.size < 2:
         return float(values.mean()), 0.0
     return float(values.mean()), float(values.std(ddof=1) / math.sqrt(values.size))
+
+
+def _pressure_cell(r: dict) -> str:
+    """The flow's mean basal pressure; for a time-averaged record also the mean of the
+    frames' instants (what a once-per-frame sample gives)."""
+    if math.isnan(r["p_base_mean"]):
+        return "-"
+    if r["p_base_time_averaged"]:
+        return f"{r['p_base_mean']:+.1f} (at the frames' instants {r['p_base_sampled_mean']:+.1f})"
+    return f"{r['p_base_mean']:+.1f} (at the frames' instants)"
 
 
 def write_table(rows: list[dict]) -> str:
@@ -168,9 +185,7 @@ def write_table(rows: list[dict]) -> str:
         lines.append(f"| {r['case']} | {r['packing']} | {r['seed']} | {r['discs']} | "
                      f"{r['solid_fraction']:.3f} | {r['runout']:.2f} | {r['height']:.3f} | "
                      f"{r['t90_s']:.2f} | {r['t_end_s']:.2f} | "
-                     f"{100 * r['moving_at_end']:.0f} % | "
-                     + ("-" if math.isnan(r["p_base_mean"]) else f"{r['p_base_mean']:+.1f}")
-                     + " |")
+                     f"{100 * r['moving_at_end']:.0f} % | " + _pressure_cell(r) + " |")
     lines += ["", "Mean +- standard error over the seeds; the ratio's error from both.", "",
               "| case | seeds | loose (L_f-L_i)/L_i | dense | dense / loose | loose H_f/L_i "
               "| dense H_f/L_i | loose t_90 [s] | dense t_90 [s] | loose basal p [Pa] "
@@ -239,17 +254,33 @@ def plot_pressure(rows: list[dict]) -> Path | None:
         for packing, colour in colours.items():
             runs = [r for r in rows if r["case"] == case and r["packing"] == packing]
             for k, r in enumerate(runs):
-                ax.plot(r["time"], r["p_base"], color=colour, lw=1.1, alpha=0.85,
-                        label=f"{packing} ({len(runs)} packings)" if k == 0 else None)
-                if r["p_base_time_averaged"]:   # the same runs' instants, for contrast
-                    ax.plot(r["time"], r["p_sampled"], color=colour, lw=0.5, alpha=0.35,
-                            ls=":", label="at the frames' instants" if k == 0 else None)
+                label = f"{packing} ({len(runs)} packings)" if k == 0 else None
+                if not r["p_base_time_averaged"]:
+                    ax.plot(r["time"], r["p_base"], color=colour, lw=1.1, alpha=0.85,
+                            label=label)
+                    continue
+                # The exact mean over the frames spanning one acoustic period (the frame
+                # means are equal-interval averages), which cancels the slowest sound wave;
+                # the frame means themselves faint.
+                t, p = np.asarray(r["time"]), np.asarray(r["p_base"])
+                width = max(1, round(r["acoustic_period_s"] / (t[2] - t[1])))
+                smooth = np.convolve(p[1:], np.ones(width) / width, mode="valid")
+                t_mid = t[1:][width - 1:] - 0.5 * (width - 1) * (t[2] - t[1])
+                ax.plot(t, p, color=colour, lw=0.5, alpha=0.3)
+                ax.plot(t_mid, smooth, color=colour, lw=1.3, alpha=0.9, label=label)
+                if k == 0 and packing == "dense":
+                    ax.plot([], [], color="0.5", lw=0.5, alpha=0.5,
+                            label="each frame interval's mean")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.axvspan(0.0, FLOW_TIME, color="0.9", zorder=0)
         ax.set_xlim(0.0, 3.0)
         averaged = any(r["p_base_time_averaged"] for r in rows if r["case"] == case)
-        ax.set_title(TITLES[case] + (", mean over each frame interval" if averaged else ""),
-                     fontsize=9)
+        if averaged:   # scaled to the means; the instants' +-60 Pa run off the panel
+            lim = 1.1 * max(np.abs(r["p_base"]).max() for r in rows if r["case"] == case)
+            ax.set_ylim(-lim, lim)
+        period = next((r["acoustic_period_s"] for r in rows if r["case"] == case), math.nan)
+        ax.set_title(TITLES[case] + (f": mean over the tank's acoustic period {period:.2f} s"
+                                     if averaged else ""), fontsize=9)
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -8,10 +8,15 @@ diameter), poured loose (the scene's friction, phi 0.76) and dense (frictionless
 the fluid pressure on the two node rows above the floor under the back half of the column
 over the first second (`granjax.analysis.basal_pore_pressure`).
 
-Measured, this test (seed 0, 25 frames): dense mean -5.2 Pa, every frame negative (largest
--1.6 Pa); loose mean +3.5 Pa, peak +11.1 Pa. The same scene at seeds 1 and 2 (frames every
-0.06 s): dense -3.2 and -4.7 Pa, every frame negative; loose +1.5 and +0.8 Pa, peaks +6.1
-and +6.2 Pa, so the assertions hold for other packings too. The column's buoyant weight
+The pressure is the frame-interval mean (`frames/fluid_pressure_mean`, every lattice step
+of each 0.04 s interval). Measured, this test (seed 0, 25 frames, ninth session): dense mean
+-5.1 Pa, every frame negative (largest -1.1 Pa); loose mean -0.2 Pa, peak +2.2 Pa (the
+frames' instants: -5.2 / -1.6 and -0.1 / +2.6 Pa). When the test was written the same seed
+poured a packing that has since moved by round-off, and gave dense -5.2 Pa and loose
++3.5 Pa with a peak of +11.1 Pa; seeds 1 and 2 then gave dense -3.2 and -4.7 Pa, every
+frame negative, loose +1.5 and +0.8 Pa, peaks +6.1 and +6.2 Pa. The dense column's
+suction is robust; the loose column's positive peak is the small, packing-dependent part
+(+2.2 against the asserted 2 Pa now). The column's buoyant weight
 per floor area is ~140 Pa. At 6 cells per d over four seeds: experiments/packing_density.md.
 """
 
