@@ -1,7 +1,8 @@
 """Figures of immersed collapses: the fluid around the grains, and the cases side by side.
 
 - `fluid_snapshot`: the frame nearest a time (default 0.3 s, the paper's Fig. 2b): fluid
-  speed as a colour field with velocity arrows, the grains drawn over it as discs.
+  speed as a colour field with velocity arrows, the grains drawn over it as discs; below,
+  the pressure averaged over the frame interval (where recorded).
 - `compare_fronts`: front position (x_f - L_i) / L_i against t for several runs (dry and
   the four viscosities) on one plot.
 - `compare_deposits`: the final deposits of several runs stacked, same axes.
@@ -29,13 +30,17 @@ def _discs(ax, position: np.ndarray, radius: np.ndarray, **style) -> None:
 
 
 def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | None:
-    """Fluid speed and grains at the frame nearest `time` [s]; None for a dry run."""
+    """Fluid speed and grains at the frame nearest `time` [s], and below it, where the run
+    recorded it, the pressure averaged over the frame interval ending there; None for a dry
+    run."""
     with io.open_results(results) as fh:
         if "frames/fluid_velocity" not in fh:
             return None
         times = fh["time"][()]
         k = int(np.argmin(np.abs(times - time)))
         u = fh["frames/fluid_velocity"][k]                 # (2, nx, ny) [m/s]
+        mean_p = (fh["frames/fluid_pressure_mean"][k] if k > 0 and
+                  "frames/fluid_pressure_mean" in fh else None)
         pos = fh["frames/position"][k]
         radius = fh["radius"][()]
         tank = np.asarray(fh.attrs["tank"])
@@ -46,8 +51,10 @@ def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | No
     y = (np.arange(ny) + 0.5) * dx * CM
     speed = np.hypot(u[0], u[1])
     x_max = min(tank[0] * CM, float(np.max(pos[:, 0]) * CM * 1.6 + 3))
-    fig, ax = plt.subplots(figsize=(4.0 * x_max / (tank[1] * CM) + 1.6, 4.2),
-                           constrained_layout=True)
+    rows = 1 if mean_p is None else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(4.0 * x_max / (tank[1] * CM) + 1.6, 4.2 * rows),
+                             constrained_layout=True, squeeze=False)
+    ax = axes[0, 0]
     mesh = ax.pcolormesh(x, y, speed.T, shading="auto", cmap="Blues",
                          vmax=max(float(np.percentile(speed, 99.5)), 1e-6))
     step = max(1, nx // 45)
@@ -55,13 +62,24 @@ def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | No
               color="0.35", width=0.0015, scale_units="xy",
               scale=float(np.percentile(speed, 99.5)) / (step * dx * CM) + 1e-12)
     _discs(ax, pos, radius, facecolors="tab:orange", edgecolors="k", linewidths=0.2)
-    ax.set_xlim(0, x_max)
-    ax.set_ylim(0, tank[1] * CM)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [cm]")
-    ax.set_ylabel("y [cm]")
     fig.colorbar(mesh, ax=ax, label="fluid speed [m/s]", shrink=0.8)
     ax.set_title(f"{name}: t = {times[k]:.3f} s", fontsize=10)
+    if mean_p is not None:
+        ax = axes[1, 0]
+        # Symmetric about zero: suction blue, overpressure red; the extreme 1 % clipped.
+        lim = max(float(np.percentile(np.abs(mean_p), 99.0)), 1e-9)
+        mesh = ax.pcolormesh(x, y, mean_p.T, shading="auto", cmap="RdBu_r", vmin=-lim,
+                             vmax=lim)
+        _discs(ax, pos, radius, facecolors="none", edgecolors="k", linewidths=0.3)
+        fig.colorbar(mesh, ax=ax, label="pressure, frame-interval mean [Pa]", shrink=0.8)
+        ax.set_title(f"fluid pressure averaged over {times[k - 1]:.3f}-{times[k]:.3f} s "
+                     "(every lattice step)", fontsize=10)
+    for ax in axes[:, 0]:
+        ax.set_xlim(0, x_max)
+        ax.set_ylim(0, tank[1] * CM)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [cm]")
+        ax.set_ylabel("y [cm]")
     path = Path(out_dir) / f"{name}_fluid_{times[k]:.2f}s.png"
     fig.savefig(path, dpi=130)
     plt.close(fig)
