@@ -26,8 +26,9 @@ DX = TANK[0] / NX
 def _immersed_like(path: Path) -> Path:
     """A 2D immersed-collapse results file whose fields encode where they live.
 
-    fluid_velocity[k] = (x + k, y + 2 k) at each interior node (x_i = (i + 1/2) dx), and
-    each grain's velocity is its position plus (k, 2 k).
+    fluid_velocity[k] = (x + k, y + 2 k) at each interior node (x_i = (i + 1/2) dx), its
+    frame-interval mean pressure x + 3 k, and each grain's velocity is its position plus
+    (k, 2 k).
     """
     x = (np.arange(NX) + 0.5) * DX
     y = (np.arange(NY) + 0.5) * DX
@@ -45,6 +46,7 @@ def _immersed_like(path: Path) -> Path:
         "contact_valid": np.zeros((FRAMES, 4 * N), bool),
         "fluid_velocity": fluid.astype(np.float32),
         "fluid_pressure": rng.normal(size=(FRAMES, NX, NY)),
+        "fluid_pressure_mean": np.broadcast_to(x[:, None] + 3 * k, (FRAMES, NX, NY)),
     }
     return io.write_run(path, config_text="", frames=frames, times=np.arange(FRAMES) * 0.05,
                         attrs={"tank": np.asarray(TANK), "dimension": 2},
@@ -144,9 +146,10 @@ def test_immersed_xdmf_references_exist_and_fields_sit_on_their_nodes(tmp_path):
         nodes = _mesh_points(f)                  # (X, Y, Z) = (0, y, x)
         assert nodes.shape == (NX * NY, 3) and np.all(nodes[:, 0] == 0)
         fields = _attributes(f, tmp_path)
-        assert sorted(fields) == ["pressure", "velocity_x", "velocity_y"]
+        assert sorted(fields) == ["mean_pressure", "pressure", "velocity_x", "velocity_y"]
         # each node's value is its own granjax position, shifted by (k, 2 k)
         np.testing.assert_allclose(fields["velocity_x"], nodes[:, 2] + k, rtol=1e-6)
+        np.testing.assert_allclose(fields["mean_pressure"], nodes[:, 2] + 3 * k, rtol=1e-6)
         np.testing.assert_allclose(fields["velocity_y"], nodes[:, 1] + 2 * k, rtol=1e-6)
 
         points = _particle_points(p, tmp_path)
