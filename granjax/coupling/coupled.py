@@ -109,9 +109,8 @@ class CoupledState:
     `density_sum` and `density_samples` are kept only by a run that records the fluid
     pressure averaged over time (`init(..., mean_density=True)`, as `granjax run` and the
     sweeps' runs do; None otherwise, so the differentiable driver carries nothing extra):
-    the sum, over the lattice steps
-    since the last `restart_mean_density`, of each step's pre-collision density deviation
-    rho - 1 [lu] (grid shape), and how many steps it holds.
+    the sum, over the lattice steps since the last `restart_mean_density`, of each step's
+    pre-collision density deviation rho - 1 [lu] (grid shape), and how many steps it holds.
     """
 
     fluid: FluidState
