@@ -230,6 +230,31 @@ def test_dense_array_permeability_depends_on_tau_and_on_the_collision():
     assert ratio[(0.51, "bgk")] > ratio[(0.51, "trt")] + 0.3
 
 
+def test_packing_permeability_of_an_array_is_its_drag_coefficients_inverse():
+    """`periodic_packing_permeability` (any number of held grains) against
+    `periodic_array_drag` (one) on the same c = 0.5 square array: k = L^2 / (F / (mu U)) for
+    one disc in an L-cell cell and for two in a 2L x L box (measured equal to 1e-8 in
+    both), with the grains' force balancing the body force's momentum."""
+    from granjax.coupling.array_drag import (
+        disc_diameter,
+        periodic_array_drag,
+        periodic_packing_permeability,
+    )
+
+    cell = 16
+    d = disc_diameter(cell, 0.5)
+    one = periodic_array_drag(1.0, "trt", d, cell)
+    k_array = cell**2 / one["F_over_mu_U"]
+    for centres, box in (([[0.5 * cell, 0.5 * cell]], (cell, cell)),
+                         ([[0.5 * cell, 0.5 * cell], [1.5 * cell, 0.5 * cell]],
+                          (2 * cell, cell))):
+        r = periodic_packing_permeability(centres, [0.5 * d] * len(centres), box, 1.0, "trt",
+                                          chunk=400)
+        assert r["k_cells2"] == pytest.approx(k_array, rel=1e-5)
+        assert abs(r["force_balance"]) < 1e-9
+        assert r["grain_drift_cells"] < 1e-9
+
+
 def test_dense_array_drag_converges_as_the_throats_are_resolved():
     """The same c = 0.5 array at twice the resolution (4-cell throats, a 20-cell cell), TRT:
     the drag closes on Sangani & Acrivos's, to 0.85-0.95 at tau = 0.51 (measured 0.899, from

@@ -154,18 +154,8 @@ def periodic_array_drag(tau: float, collision: str, d_cells: float, cell: int, *
         rho, u = fields(fs, params.fluid, s.fluid)           # as the next collision sees
         return s, jnp.sum(rho * u[0]) / jnp.sum(rho)
 
-    state, history = init(params, dem0), []
-    for _ in range(max_chunks):
-        state, u = run(state)
-        history.append(float(u))
-        if not math.isfinite(history[-1]):
-            raise FloatingPointError(f"tau {tau} {collision}: U went non-finite at step "
-                                     f"{len(history) * chunk}")
-        if len(history) >= 3 and abs(history[-1] - history[-2]) < steady * abs(history[-1]):
-            break
-    else:
-        raise RuntimeError(f"tau {tau} {collision}: U not steady to {steady} after "
-                           f"{max_chunks} chunks of {chunk} steps")
+    state, history = _run_to_steady(run, init(params, dem0), chunk, steady, max_chunks,
+                                    f"tau {tau} {collision}")
     hydrodynamic = g * fluid_nodes                # F_h, the momentum the force puts in
     ratio = g * nodes / (nu * history[-1])
     return {"tau": tau, "collision": collision, "magic": magic, "d_cells": d_cells, "cell": cell,
@@ -177,6 +167,85 @@ def periodic_array_drag(tau: float, collision: str, d_cells: float, cell: int, *
                                                                  - centre[0]))),
             "hydrodynamic_share": fluid_nodes / nodes,
             "force_balance": float(state.hydro_force[0, 0]) / hydrodynamic - 1.0}
+
+
+def _run_to_steady(run, state, chunk: int, steady: float, max_chunks: int, label: str):
+    """Chunks of `run(state) -> (state, U)` until U changes by under `steady` (relative)
+    over one, at least three; (final state, U after each chunk)."""
+    history = []
+    for _ in range(max_chunks):
+        state, u = run(state)
+        history.append(float(u))
+        if not math.isfinite(history[-1]):
+            raise FloatingPointError(f"{label}: U went non-finite at step "
+                                     f"{len(history) * chunk}")
+        if len(history) >= 3 and abs(history[-1] - history[-2]) < steady * abs(history[-1]):
+            return state, history
+    raise RuntimeError(f"{label}: U not steady to {steady} after {max_chunks} chunks of "
+                       f"{chunk} steps")
+
+
+def periodic_packing_permeability(centres: Any, radii: Any, box: Sequence[int], tau: float,
+                                  collision: str, *, steady: float = 1e-5,
+                                  max_chunks: int = 400, chunk: int = 1000,
+                                  velocity: float = 1e-5, guess: float = 3e-3,
+                                  dtype: str = "float64",
+                                  magic: float = MAGIC_POISEUILLE) -> dict:
+    """Darcy permeability of grains held still in a periodic box, the coupled solver's own
+    Noble-Torczynski step (as `periodic_array_drag`, for any number of grains).
+
+    `centres` (N, D) and hydrodynamic `radii` (N,) in lattice cells (node n at coordinate n),
+    `box` the lattice shape (periodic on every axis). A body force g along x drives the
+    flow; in steady state Darcy's law gives the superficial velocity U = k g / nu, so
+    k = nu U / g [cells^2] (no geometric input, the form of `periodic_array_drag`'s
+    F = g L^dim). g is sized for U ~ `velocity` at a permeability `guess` x d_mean^2 (Stokes:
+    k does not depend on it). Chunks of `chunk` steps until U changes by under `steady`.
+    """
+    if tau <= 0.5:
+        raise ValueError(f"tau = {tau} must be above 1/2")
+    centres = jnp.asarray(centres, dtype)
+    radii = jnp.asarray(radii, dtype)
+    dim = centres.shape[1]
+    shape = tuple(int(n) for n in box)
+    nu = (tau - 0.5) / 3.0
+    d_mean = 2.0 * float(jnp.mean(radii))
+    g = velocity * nu / (guess * d_mean**2)
+    fs = FluidStatic(lattice=D2Q9 if dim == 2 else D3Q19, shape=shape,
+                     collision=CollisionModel(collision), dtype=dtype, solid=None,
+                     forced=True)
+    ds = DEMStatic(dim=dim, box=tuple(float(n) for n in shape), dt=1.0,
+                   max_radius=float(jnp.max(radii)), walls=(), dtype=dtype)
+    dp = DEMParams.create(dim, normal_stiffness=1.0, restitution=0.5, friction=0.3,
+                          gravity=(0.0,) * dim, dtype=dtype)
+    cs = CouplingStatic(dx=1.0, dt=1.0, substeps=1, hydrodynamic_radius_ratio=1.0,
+                        max_radius=float(jnp.max(radii)), wall_layers=(0,) * dim)
+    # grains this heavy do not move on any time scale here (their contacts are ~1e-12 lu)
+    dem0 = make_dem(ds)[0](dp, centres, radii, 1e12)
+    params = CoupledParams(
+        fluid=fluid_params(fs, viscosity=nu, body_force=(g,) + (0.0,) * (dim - 1),
+                           magic=magic),
+        dem=dp, fluid_density=jnp.asarray(1.0, dtype))
+    init, step = make_coupled(fs, ds, cs)
+
+    @jax.jit
+    def run(s):
+        s = jax.lax.scan(lambda s, _: (step(params, s), None), s, None, length=chunk)[0]
+        rho, u = fields(fs, params.fluid, s.fluid)
+        return s, jnp.sum(rho * u[0]) / jnp.sum(rho)
+
+    state, history = _run_to_steady(run, init(params, dem0), chunk, steady, max_chunks,
+                                    f"packing tau {tau} {collision}")
+    nodes = math.prod(shape)
+    fp = footprint(cs.node_coordinates(centres), radii, shape, cs.stencil)
+    fluid_nodes = nodes - float(jnp.sum(psm_weight(jnp.minimum(fp.gamma, 1.0), tau)))
+    return {"tau": tau, "collision": collision, "magic": magic, "grains": int(radii.shape[0]),
+            "box": shape, "d_mean_cells": d_mean, "k_cells2": nu * history[-1] / g,
+            "k_over_d2": nu * history[-1] / g / d_mean**2, "steps": len(history) * chunk,
+            "last_change": abs(history[-1] - history[-2]) / abs(history[-1]),
+            "re": history[-1] * d_mean / nu,
+            "force_balance": float(jnp.sum(state.hydro_force[:, 0])) / (g * fluid_nodes)
+            - 1.0,
+            "grain_drift_cells": float(jnp.max(jnp.abs(state.dem.position - centres)))}
 
 
 def drag_table(runs: Sequence[Mapping[str, Any]], label: str = "") -> list[dict]:
