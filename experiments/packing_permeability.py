@@ -14,7 +14,7 @@ default), 12 and 18 cells per d, TRT and BGK, tau = 0.501 (water's runs sit at 0
 and tau = 1; float64.
 
     nice -n 10 .venv/bin/python experiments/packing_permeability.py [--cells 6 12 18]
-        [--seam-check]
+        [--seam-check] [--replot]
 
 Writes experiments/packing_permeability.csv and docs/figures/packing_permeability.png.
 """
@@ -95,7 +95,9 @@ def measure(cells_per_d: float, tau: float, collision: str,
     # body force for Re = U d / nu ~ 0.01 at the expected k: Stokes flow, k independent of it
     r = periodic_packing_permeability(centres, radii, box, tau, collision, chunk=chunk,
                                       velocity=0.01 * nu / d_cells, guess=2e-3)
-    r.update(cells_per_d=cells_per_d, window_d=height_d, area_fraction=area,
+    # k over the grains' contact diameter squared (the function's d_mean is the footprint's)
+    r["d_hydrodynamic_cells"] = r.pop("d_mean_cells")
+    r.update(cells_per_d=cells_per_d, window_d=height_d, area_fraction=area, d_cells=d_cells,
              k_over_d2=r["k_cells2"] / d_cells**2, wall_s=time.perf_counter() - t0)
     r.pop("box")
     print(f"{cells_per_d:4g} cells/d window {height_d:g} d tau {tau:<6g} {collision}: "
@@ -113,20 +115,19 @@ def plot(rows: list[dict]) -> Path:
         for tau in TAUS:
             sel = sorted((r for r in rows if r["collision"] == collision and r["tau"] == tau
                           and r["window_d"] == WINDOW_HEIGHT), key=lambda r: r["cells_per_d"])
-            if not sel:
-                continue
-            finest = sel[-1]["k_over_d2"]
-            ax.plot([r["cells_per_d"] for r in sel], [r["k_over_d2"] / finest for r in sel],
-                    styles[collision], marker="o", color=colours[tau],
-                    label=f"{collision.upper()}, tau = {tau:g}")
-    ax.axhline(1.0, color="k", lw=0.6)
+            if sel:
+                ax.plot([r["cells_per_d"] for r in sel], [r["k_over_d2"] for r in sel],
+                        styles[collision], marker="o", color=colours[tau],
+                        label=f"{collision.upper()}, tau = {tau:g}")
     ax.axvline(6, color="0.6", lw=0.8, ls=":")
-    ax.text(6.3, ax.get_ylim()[1] * 0.97, "default", fontsize=8, va="top", color="0.4")
+    ax.set_yscale("log")
+    ax.text(6.3, 0.97, "default", fontsize=8, va="top", color="0.4",
+            transform=ax.get_xaxis_transform())
     ax.set_xlabel("cells per grain diameter")
-    ax.set_ylabel("k / k(finest)")
+    ax.set_ylabel("Darcy permeability k / d^2")
     ax.set_title("Permeability of the default column's packing\n(periodic window, grains "
                  "held, hydrodynamic radius 0.8 r)", fontsize=9)
-    ax.grid(alpha=0.3)
+    ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     FIGURE.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGURE, dpi=120)
@@ -139,7 +140,12 @@ def main() -> None:
     ap.add_argument("--cells", type=float, nargs="+", default=[6, 12, 18])
     ap.add_argument("--seam-check", action="store_true",
                     help="also the 9 d window at 12 cells per d")
+    ap.add_argument("--replot", action="store_true", help="only plot the committed CSV")
     args = ap.parse_args()
+    if args.replot:
+        rows = io.read_csv(RESULTS, text=("collision",))
+        print(f"wrote {plot(rows)}")
+        return
     rows = [measure(n, tau, collision) for n in args.cells for tau in TAUS
             for collision in COLLISIONS]
     if args.seam_check:
