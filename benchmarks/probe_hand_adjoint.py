@@ -30,6 +30,7 @@ states: (1 + hand / forward)x.
 
 from __future__ import annotations
 
+import functools
 import statistics
 import sys
 import time
@@ -111,28 +112,19 @@ def states(tau, f):
     return jax.lax.scan(body, f, None, length=STEPS)
 
 
-def adjoint(tau, final, stored):
-    """The reverse sweep over stored input states: (d/d tau, d/d f0) of sum(f_N^2)."""
+def adjoint(tau, final, stored, one_state: bool = False):
+    """The reverse sweep over stored input states: (d/d tau, d/d f0) of sum(f_N^2).
+
+    `one_state`: re-read the first stored state at every step instead, the adjoint's
+    arithmetic without the per-step read of the stack (a timing probe, not a gradient).
+    """
     def body(carry, s):
         g, dtau = carry
-        g_streamed, dt = bgk_adjoint(stream(s), g, tau)
+        g_streamed, dt = bgk_adjoint(stream(stored[0] if one_state else s), g, tau)
         return (unstream(g_streamed), dtau + dt), None
-    (g, dtau), _ = jax.lax.scan(body, (2.0 * final, jnp.zeros_like(final[0])), stored,
-                                reverse=True)
-    return jnp.sum(dtau), g
-
-
-def adjoint_one_state(tau, final, stored):
-    """The same sweep re-reading one state every step: the adjoint's arithmetic without the
-    per-step read of the stored stack."""
-    s0 = stored[0]
-
-    def body(carry, _):
-        g, dtau = carry
-        g_streamed, dt = bgk_adjoint(stream(s0), g, tau)
-        return (unstream(g_streamed), dtau + dt), None
-    (g, dtau), _ = jax.lax.scan(body, (2.0 * final, jnp.zeros_like(final[0])), None,
-                                length=STEPS)
+    (g, dtau), _ = jax.lax.scan(body, (2.0 * final, jnp.zeros_like(final[0])),
+                                None if one_state else stored, length=STEPS,
+                                reverse=not one_state)
     return jnp.sum(dtau), g
 
 
@@ -170,7 +162,8 @@ def main() -> None:
         "hand (forward storing states + adjoint)": (jax.jit(hand_grad), (tau, f0)),
         "forward storing states alone": (jax.jit(states), (tau, f0)),
         "adjoint pass alone": (jax.jit(adjoint), (tau, final, stored)),
-        "adjoint pass, one state re-read": (jax.jit(adjoint_one_state), (tau, final, stored)),
+        "adjoint pass, one state re-read": (jax.jit(functools.partial(adjoint, one_state=True)),
+                                            (tau, final, stored)),
     }
     times = {k: [] for k in programs}
     for fn, args in programs.values():

@@ -77,7 +77,9 @@ def window(cells_per_d: float, height_d: float = WINDOW_HEIGHT):
     n_y = round(height / dx)
     height = n_y * dx
     keep = (position[:, 1] >= y0) & (position[:, 1] < y0 + height)
-    # node n at coordinate n sits at (n + 1/2) dx, as on a periodic lattice axis
+    # positions x / dx (the solver puts node n at n + 1/2); the half-cell shift is a uniform
+    # translation of the periodic window, which moves only the grains' sub-cell alignment,
+    # kept as the committed table was measured with it
     centres = np.stack([position[keep, 0] / dx - 0.5, (position[keep, 1] - y0) / dx - 0.5],
                        axis=1)
     area = float(np.sum(np.pi * radius[keep] ** 2)) / (length * height)

@@ -194,12 +194,14 @@ def periodic_packing_permeability(centres: Any, radii: Any, box: Sequence[int], 
     """Darcy permeability of grains held still in a periodic box, the coupled solver's own
     Noble-Torczynski step (as `periodic_array_drag`, for any number of grains).
 
-    `centres` (N, D) and hydrodynamic `radii` (N,) in lattice cells (node n at coordinate n),
-    `box` the lattice shape (periodic on every axis). A body force g along x drives the
-    flow; in steady state Darcy's law gives the superficial velocity U = k g / nu, so
-    k = nu U / g [cells^2] (no geometric input, the form of `periodic_array_drag`'s
-    F = g L^dim). g is sized for U ~ `velocity` at a permeability `guess` x d_mean^2 (Stokes:
-    k does not depend on it). Chunks of `chunk` steps until U changes by under `steady`.
+    `centres` (N, D) and hydrodynamic `radii` (N,) in lattice cells, positions as the
+    coupled solver takes them (x / dx, node n at n + 1/2: `CouplingStatic.node_coordinates`
+    with no wall layers), `box` the lattice shape (periodic on every axis). A body force g
+    along x drives the flow; in steady state Darcy's law gives the superficial velocity
+    U = k g / nu, so k = nu U / g [cells^2] (no geometric input, the form of
+    `periodic_array_drag`'s F = g L^dim). g is sized for U ~ `velocity` at a permeability
+    `guess` x d_mean^2 (Stokes: k does not depend on it). Chunks of `chunk` steps until U
+    changes by under `steady`.
     """
     if tau <= 0.5:
         raise ValueError(f"tau = {tau} must be above 1/2")
