@@ -4,9 +4,10 @@ A weakly compressible lattice carries sound waves at its own sound speed (a few 
 paper's column), and in water they are barely damped: a pressure read once per frame is
 mostly those waves. `frames/fluid_pressure_mean` averages every lattice step of each frame
 interval. Checked here against the instantaneous pressure of each state of the interval,
-stepped one at a time: the mean of the k-th frame is that of the states k-1 frames and
-0 ... frame_every - 1 steps in (the step sums the density it collides, the one the record
-reads off the state before it), and it starts afresh at every frame.
+stepped one at a time: frame k's mean is the mean of the record's pressure over the
+interval's states from its first (frame k - 1's) to the one before its last (the step sums
+the density it collides, which the record reads off the state before that step), and it
+starts afresh at every frame.
 """
 
 import tomllib
