@@ -54,6 +54,9 @@ HYDRODYNAMIC_RATIO = 0.8      # the 2D default
 WINDOW_BOTTOM = 3.0           # [d] above the floor
 WINDOW_HEIGHT = 12.0          # [d]
 TAUS = (0.501, 1.0)
+COLUMNS = ("tau", "collision", "magic", "grains", "k_cells2", "k_over_d2", "steps",
+           "last_change", "re", "force_balance", "grain_drift_cells", "d_hydrodynamic_cells",
+           "cells_per_d", "window_d", "area_fraction", "d_cells", "wall_s")
 COLLISIONS = ("trt", "bgk")
 
 
@@ -97,11 +100,9 @@ def measure(cells_per_d: float, tau: float, collision: str,
     # body force for Re = U d / nu ~ 0.01 at the expected k: Stokes flow, k independent of it
     r = periodic_packing_permeability(centres, radii, box, tau, collision, chunk=chunk,
                                       velocity=0.01 * nu / d_cells, guess=2e-3)
-    # k over the grains' contact diameter squared (the function's d_mean is the footprint's)
-    r["d_hydrodynamic_cells"] = r.pop("d_mean_cells")
+    # k over the grains' contact diameter squared (d_hydrodynamic_cells is the footprint's)
     r.update(cells_per_d=cells_per_d, window_d=height_d, area_fraction=area, d_cells=d_cells,
              k_over_d2=r["k_cells2"] / d_cells**2, wall_s=time.perf_counter() - t0)
-    r.pop("box")
     print(f"{cells_per_d:4g} cells/d window {height_d:g} d tau {tau:<6g} {collision}: "
           f"k / d^2 = {r['k_over_d2']:.4e}, {r['grains']} grains, {r['steps']} steps, "
           f"change {r['last_change']:.1e}, Re {r['re']:.1e}, force balance "
@@ -153,7 +154,7 @@ def main() -> None:
     if args.seam_check:
         rows += [measure(12, tau, collision, height_d=9.0) for tau in TAUS
                  for collision in COLLISIONS]
-    io.write_csv(RESULTS, rows, float_format=".6g")
+    io.write_csv(RESULTS, rows, fieldnames=COLUMNS, float_format=".6g")
     print(f"wrote {RESULTS} and {plot(rows)}")
 
 

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from granjax.coupling.coupled import CoupledParams, CouplingStatic, make_coupled
-from granjax.coupling.footprint import footprint
+from granjax.coupling.footprint import footprint, solid_fraction_field
 from granjax.coupling.psm import psm_weight
 from granjax.dem.model import DEMParams, DEMStatic, make_dem
 from granjax.lbm.collision import MAGIC_POISEUILLE, CollisionModel
@@ -117,44 +117,18 @@ def periodic_array_drag(tau: float, collision: str, d_cells: float, cell: int, *
     if not 0 < d_cells < cell:
         raise ValueError(f"d_cells = {d_cells} must be in (0, cell = {cell})")
     nu = (tau - 0.5) / 3.0                        # lattice units: dx = dt = 1
-    dx, dt = 1.0, 1.0
-    radius = 0.5 * d_cells
-    shape = (cell,) * dim
-    fs = FluidStatic(lattice=D2Q9 if dim == 2 else D3Q19, shape=shape,
-                     collision=CollisionModel(collision), dtype=dtype, solid=None,
-                     forced=True)
-    ds = DEMStatic(dim=dim, box=(float(cell),) * dim, dt=dt, max_radius=radius, walls=(),
-                   dtype=dtype)
-    dp = DEMParams.create(dim, normal_stiffness=1.0, restitution=0.5, friction=0.3,
-                          gravity=(0.0,) * dim, dtype=dtype)
-    cs = CouplingStatic(dx=dx, dt=dt, substeps=1, hydrodynamic_radius_ratio=1.0,
-                        max_radius=radius, wall_layers=(0,) * dim)
-    centre = jnp.full((1, dim), 0.5 * cell, dtype)
-    # a grain this heavy does not move on any time scale here (no gravity, no contacts)
-    dem0 = make_dem(ds)[0](dp, centre, jnp.asarray([radius], dtype), 1e12)
-    fp = footprint(cs.node_coordinates(centre), jnp.asarray([radius], dtype), shape,
-                   cs.stencil)
     nodes = cell**dim
-    fluid_nodes = nodes - float(jnp.sum(psm_weight(jnp.minimum(fp.gamma, 1.0), tau)))
     c = (math.pi / 4 * d_cells**2 if dim == 2 else math.pi / 6 * d_cells**3) / nodes
     reference = reference or exact_drag(dim, d_cells, cell)
     g = reference * nu * (reynolds * nu / d_cells) / nodes   # per node [lu]
-    params = CoupledParams(
-        fluid=fluid_params(fs, viscosity=nu, body_force=(g,) + (0.0,) * (dim - 1),
-                           magic=magic),
-        dem=dp, fluid_density=jnp.asarray(1.0, dtype))
-    init, step = make_coupled(fs, ds, cs)
     # the mean flow's momentum rho U L^dim decays through the hydrodynamic part of the drag
     slowest_rate = nu * min(4 * math.pi**2 / cell**2, reference * (1 - c) / nodes)
     chunk = max(200, round(1.0 / slowest_rate))
-
-    @jax.jit
-    def run(s):
-        s = jax.lax.scan(lambda s, _: (step(params, s), None), s, None, length=chunk)[0]
-        rho, u = fields(fs, params.fluid, s.fluid)           # as the next collision sees
-        return s, jnp.sum(rho * u[0]) / jnp.sum(rho)
-
-    state, history = _run_to_steady(run, init(params, dem0), chunk, steady, max_chunks,
+    centre = jnp.full((1, dim), 0.5 * cell, dtype)
+    run, state0, fluid_nodes = _held_grains(centre, jnp.asarray([0.5 * d_cells], dtype),
+                                            (cell,) * dim, tau, collision, g, magic, dtype,
+                                            chunk)
+    state, history = _run_to_steady(run, state0, chunk, steady, max_chunks,
                                     f"tau {tau} {collision}")
     hydrodynamic = g * fluid_nodes                # F_h, the momentum the force puts in
     ratio = g * nodes / (nu * history[-1])
@@ -167,6 +141,47 @@ def periodic_array_drag(tau: float, collision: str, d_cells: float, cell: int, *
                                                                  - centre[0]))),
             "hydrodynamic_share": fluid_nodes / nodes,
             "force_balance": float(state.hydro_force[0, 0]) / hydrodynamic - 1.0}
+
+
+def _held_grains(centres: jax.Array, radii: jax.Array, shape: tuple[int, ...], tau: float,
+                 collision: str, g: float, magic: float, dtype: str, chunk: int):
+    """The coupled solver's own step for grains held still in a periodic lattice box
+    (`shape`, dx = dt = 1), the fluid driven by a body force g along x [lu]: (jitted
+    `run(state) -> (state, U)` over `chunk` steps, U the superficial velocity; the initial
+    state; the fluid's share of the nodes, sum(1 - B), from the per-node solid fraction the
+    step itself blends with)."""
+    dim = centres.shape[1]
+    nu = (tau - 0.5) / 3.0
+    max_radius = float(jnp.max(radii))
+    fs = FluidStatic(lattice=D2Q9 if dim == 2 else D3Q19, shape=shape,
+                     collision=CollisionModel(collision), dtype=dtype, solid=None,
+                     forced=True)
+    ds = DEMStatic(dim=dim, box=tuple(float(n) for n in shape), dt=1.0,
+                   max_radius=max_radius, walls=(), dtype=dtype)
+    dp = DEMParams.create(dim, normal_stiffness=1.0, restitution=0.5, friction=0.3,
+                          gravity=(0.0,) * dim, dtype=dtype)
+    cs = CouplingStatic(dx=1.0, dt=1.0, substeps=1, hydrodynamic_radius_ratio=1.0,
+                        max_radius=max_radius, wall_layers=(0,) * dim)
+    # grains this heavy do not move on any time scale here (no gravity; touching grains'
+    # contact forces move them by ~1e-12 cells)
+    dem0 = make_dem(ds)[0](dp, centres, radii, 1e12)
+    params = CoupledParams(
+        fluid=fluid_params(fs, viscosity=nu, body_force=(g,) + (0.0,) * (dim - 1),
+                           magic=magic),
+        dem=dp, fluid_density=jnp.asarray(1.0, dtype))
+    init, step = make_coupled(fs, ds, cs)
+    nodes = math.prod(shape)
+    gamma, _ = solid_fraction_field(
+        footprint(cs.node_coordinates(centres), radii, shape, cs.stencil), nodes)
+    fluid_nodes = nodes - float(jnp.sum(psm_weight(gamma, tau)))
+
+    @jax.jit
+    def run(s):
+        s = jax.lax.scan(lambda s, _: (step(params, s), None), s, None, length=chunk)[0]
+        rho, u = fields(fs, params.fluid, s.fluid)           # as the next collision sees
+        return s, jnp.sum(rho * u[0]) / jnp.sum(rho)
+
+    return run, init(params, dem0), fluid_nodes
 
 
 def _run_to_steady(run, state, chunk: int, steady: float, max_chunks: int, label: str):
@@ -201,48 +216,23 @@ def periodic_packing_permeability(centres: Any, radii: Any, box: Sequence[int], 
     U = k g / nu, so k = nu U / g [cells^2] (no geometric input, the form of
     `periodic_array_drag`'s F = g L^dim). g is sized for U ~ `velocity` at a permeability
     `guess` x d_mean^2 (Stokes: k does not depend on it). Chunks of `chunk` steps until U
-    changes by under `steady`.
+    changes by under `steady`. `re` is U d / nu with d the mean footprint diameter
+    (`d_hydrodynamic_cells`).
     """
     if tau <= 0.5:
         raise ValueError(f"tau = {tau} must be above 1/2")
     centres = jnp.asarray(centres, dtype)
     radii = jnp.asarray(radii, dtype)
-    dim = centres.shape[1]
-    shape = tuple(int(n) for n in box)
     nu = (tau - 0.5) / 3.0
     d_mean = 2.0 * float(jnp.mean(radii))
     g = velocity * nu / (guess * d_mean**2)
-    fs = FluidStatic(lattice=D2Q9 if dim == 2 else D3Q19, shape=shape,
-                     collision=CollisionModel(collision), dtype=dtype, solid=None,
-                     forced=True)
-    ds = DEMStatic(dim=dim, box=tuple(float(n) for n in shape), dt=1.0,
-                   max_radius=float(jnp.max(radii)), walls=(), dtype=dtype)
-    dp = DEMParams.create(dim, normal_stiffness=1.0, restitution=0.5, friction=0.3,
-                          gravity=(0.0,) * dim, dtype=dtype)
-    cs = CouplingStatic(dx=1.0, dt=1.0, substeps=1, hydrodynamic_radius_ratio=1.0,
-                        max_radius=float(jnp.max(radii)), wall_layers=(0,) * dim)
-    # grains this heavy do not move on any time scale here (their contacts are ~1e-12 lu)
-    dem0 = make_dem(ds)[0](dp, centres, radii, 1e12)
-    params = CoupledParams(
-        fluid=fluid_params(fs, viscosity=nu, body_force=(g,) + (0.0,) * (dim - 1),
-                           magic=magic),
-        dem=dp, fluid_density=jnp.asarray(1.0, dtype))
-    init, step = make_coupled(fs, ds, cs)
-
-    @jax.jit
-    def run(s):
-        s = jax.lax.scan(lambda s, _: (step(params, s), None), s, None, length=chunk)[0]
-        rho, u = fields(fs, params.fluid, s.fluid)
-        return s, jnp.sum(rho * u[0]) / jnp.sum(rho)
-
-    state, history = _run_to_steady(run, init(params, dem0), chunk, steady, max_chunks,
+    run, state0, fluid_nodes = _held_grains(centres, radii, tuple(int(n) for n in box), tau,
+                                            collision, g, magic, dtype, chunk)
+    state, history = _run_to_steady(run, state0, chunk, steady, max_chunks,
                                     f"packing tau {tau} {collision}")
-    nodes = math.prod(shape)
-    fp = footprint(cs.node_coordinates(centres), radii, shape, cs.stencil)
-    fluid_nodes = nodes - float(jnp.sum(psm_weight(jnp.minimum(fp.gamma, 1.0), tau)))
+    k = nu * history[-1] / g
     return {"tau": tau, "collision": collision, "magic": magic, "grains": int(radii.shape[0]),
-            "box": shape, "d_mean_cells": d_mean, "k_cells2": nu * history[-1] / g,
-            "k_over_d2": nu * history[-1] / g / d_mean**2, "steps": len(history) * chunk,
+            "d_hydrodynamic_cells": d_mean, "k_cells2": k, "steps": len(history) * chunk,
             "last_change": abs(history[-1] - history[-2]) / abs(history[-1]),
             "re": history[-1] * d_mean / nu,
             "force_balance": float(jnp.sum(state.hydro_force[:, 0])) / (g * fluid_nodes)
