@@ -48,6 +48,7 @@ from probe_lattice_reverse import (  # noqa: E402
     LATTICE,
     STEPS,
     bgk_per_direction,
+    loss_of,
     stream,
 )
 from probe_lattice_reverse import C as C_FORWARD  # noqa: E402
@@ -69,8 +70,7 @@ def unstream(g: jax.Array) -> jax.Array:
 def bgk_adjoint(f: jax.Array, g: jax.Array, tau: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(C'(f)^T g, d<g, C(f)>/d tau per node) for the zero-centred BGK of
     `bgk_per_direction`. The tau gradient is left per node: the sweep accumulates the plane
-    and sums it once at the end (a sum over the grid inside the step is a separate XLA:CPU
-    fusion that re-derives every node quantity: +0.4-0.7 forward per step, measured)."""
+    and sums it once at the end."""
     fp, gp = jnp.unstack(f), jnp.unstack(g)
     q = LATTICE.q
     drho = sum(fp)
@@ -99,10 +99,7 @@ def bgk_adjoint(f: jax.Array, g: jax.Array, tau: jax.Array) -> tuple[jax.Array, 
     return jnp.stack(out), -(g_feq - g_f) * omega * omega
 
 
-def loss(tau, f):
-    f = jax.lax.scan(lambda s, _: (bgk_per_direction(stream(s), tau), None), f, None,
-                     length=STEPS)[0]
-    return jnp.sum(f * f)
+loss = loss_of(bgk_per_direction)      # sum(f_N^2) after STEPS steps, (tau, f0) -> scalar
 
 
 def states(tau, f):
