@@ -197,8 +197,18 @@ def travel_time(params: SettlingParams, drag: str = "stokes", distance: ArrayLik
     dt0 = jax.lax.stop_gradient(jnp.minimum(0.1, 0.1 * u_t / (accel * t_c)))
     event = diffrax.Event(cond_fn=lambda t, y, args, **kw: y[0] - 1.0,
                           root_finder=optx.Newton(rtol=1e-12, atol=1e-14))
+    # The stages' Newton iteration stops at tolerances looser than the step's. Once the grain
+    # settles at u_t the solution is linear in time, the stage predictor is already exact and
+    # every Newton correction is round-off from the drag's cancellation (push - F_d(u_t + du),
+    # ~eps a t_c: up to ~1e-9 at a t_c ~ 1e7). diffrax's default (VeryChord) then reads the
+    # ratio of two round-off corrections as divergence, and a Newton stopped at the step's
+    # own 1e-8 misses its test on that noise; both reject step after step until max_steps
+    # (measured on an AMD EPYC box under jit for eta_f >~ 70 Pa s; other CPUs had passed).
+    # Newton converges quadratically, so stopping at 1e-4 leaves the stage values at
+    # round-off and t_f unchanged (the test's error stays 7.6e-7, set by the step control).
+    solver = diffrax.Kvaerno5(root_finder=optx.Newton(rtol=1e-4, atol=1e-6))
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field), diffrax.Kvaerno5(), t0=jnp.zeros((), y0.dtype),
+        diffrax.ODETerm(vector_field), solver, t0=jnp.zeros((), y0.dtype),
         t1=t_end.astype(y0.dtype), dt0=dt0.astype(y0.dtype), y0=y0,
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         saveat=diffrax.SaveAt(t1=True), event=event, max_steps=max_steps)

@@ -24,8 +24,10 @@ def sweep(decades=6, n=13):
 
 def test_ode_travel_time_matches_exact_stokes_over_six_decades():
     """Must-show: the ODE t_f equals the exact Stokes travel time over six decades of eta_f/P
-    (the issue asks for 1 % over four); asserted 1e-6, a hundred times the integrator's
-    rtol = 1e-8."""
+    (the issue asks for 1 % over four); asserted 1e-6. Measured up to 7.6e-7 at the inviscid
+    end (the integrator's rtol is 1e-8; the event is located on the steps' dense output), and
+    every viscosity must finish within max_steps: the viscous end once stalled on round-off
+    (granjax.settling.travel_time, the Newton tolerances)."""
     travel = jax.jit(st.travel_time, static_argnames="drag")
     for eta in sweep():
         params = st.make_params(P, D, RHO, eta)
