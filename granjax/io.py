@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import math
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -91,9 +92,10 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], *,
               fieldnames: Sequence[str] | None = None, float_format: str | None = None) -> Path:
-    """Rows of a table (dicts) as a CSV, written atomically; `fieldnames` (default: the
-    first row's keys) picks and orders the columns, `float_format` (e.g. ".4g") the floats."""
-    names = list(fieldnames or rows[0])
+    """Rows of a table (dicts) as a CSV, written atomically; `fieldnames` (default: every
+    row's keys, in the order first seen) picks and orders the columns, a row without a
+    column leaves its cell empty, `float_format` (e.g. ".4g") formats the floats."""
+    names = list(fieldnames or dict.fromkeys(k for row in rows for k in row))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=names, extrasaction="ignore")
     writer.writeheader()
@@ -106,9 +108,10 @@ def write_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], *,
 
 def read_csv(path: str | Path, text: Sequence[str] = ()) -> list[dict[str, Any]]:
     """Rows of a CSV table as dicts, every column a float except those named in `text`
-    (the reader for `write_csv`'s numeric tables)."""
+    (the reader for `write_csv`'s numeric tables); an empty numeric cell reads as NaN."""
     with open(path, newline="") as fh:
-        return [{k: (v if k in text else float(v)) for k, v in row.items()}
+        return [{k: (v if k in text else float(v) if v != "" else math.nan)
+                 for k, v in row.items()}
                 for row in csv.DictReader(fh)]
 
 

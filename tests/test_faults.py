@@ -8,6 +8,7 @@ same chunk length and starts from the checkpoint's exact leaves (dtype and shape
 so every floating-point operation is repeated in the same order.
 """
 
+import math
 import os
 import signal
 import subprocess
@@ -288,6 +289,14 @@ def test_results_csv_round_trips_and_a_failed_write_keeps_the_previous_file(tmp_
                     {"case": "b", "value": "2.5", "steps": "20"}]
     assert io.read_csv(path, text=("case",)) == [{"case": "a", "value": 0.3333, "steps": 10.0},
                                                  {"case": "b", "value": 2.5, "steps": 20.0}]
+    # Without fieldnames every row's columns are kept: one a later row adds (a sweep's
+    # fitted law, say) is not dropped, and the rows without it read back as NaN.
+    ragged = io.write_csv(tmp_path / "ragged.csv", [{"case": "a", "value": 1.0},
+                                                    {"case": "b", "value": 2.0, "fit": 0.5}])
+    back = io.read_csv(ragged, text=("case",))
+    assert [list(row) for row in back] == [["case", "value", "fit"]] * 2
+    assert math.isnan(back[0]["fit"]) and back[1]["fit"] == 0.5
+    ragged.unlink()
     before = path.read_bytes()
     monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("disk full")))
     with pytest.raises(OSError, match="disk full"):
