@@ -164,14 +164,14 @@ def stokes_travel_time(params: SettlingParams, distance: ArrayLike | None = None
 
 
 def travel_time(params: SettlingParams, drag: str = "stokes", distance: ArrayLike | None = None,
-                rtol: float = 1e-8, atol: float = 1e-10, max_steps: int = 16384) -> Array:
+                rtol: float = 1e-10, atol: float = 1e-12, max_steps: int = 16384) -> Array:
     """Travel time t_f [s] over `distance` (default d) from rest, by integrating the appendix's
     equation of motion with diffrax up to the event s = distance.
 
     The state is (s / D, u t_c / D) in time scaled by t_c = t_dry + t_sub, so the tolerances
-    are relative (rtol = 1e-8 by default: tighter tolerances stall the implicit solver on
-    its own Newton noise). The end time is a proven upper bound for any drag with F_d(u) / u
-    non-decreasing (both laws here): t_f <= 1.5 t_dry + u_t / a_c + 2 D / u_t.
+    are relative (rtol = 1e-10 by default: the travel time to ~2e-8 of the exact Stokes one
+    over eight decades of eta_f). The end time is a proven upper bound for any drag with
+    F_d(u) / u non-decreasing (both laws here): t_f <= 1.5 t_dry + u_t / a_c + 2 D / u_t.
     Use float64 parameters (`make_params` default): the float32 path does not trace yet.
     """
     if drag not in DRAG_LAWS:
@@ -200,12 +200,13 @@ def travel_time(params: SettlingParams, drag: str = "stokes", distance: ArrayLik
     # The stages' Newton iteration stops at tolerances looser than the step's. Once the grain
     # settles at u_t the solution is linear in time, the stage predictor is already exact and
     # every Newton correction is round-off from the drag's cancellation (push - F_d(u_t + du),
-    # ~eps a t_c: up to ~1e-9 at a t_c ~ 1e7). diffrax's default (VeryChord) then reads the
+    # ~eps a t_c: up to ~2e-9 at a t_c ~ 1e7). diffrax's default (VeryChord) then reads the
     # ratio of two round-off corrections as divergence, and a Newton stopped at the step's
-    # own 1e-8 misses its test on that noise; both reject step after step until max_steps
-    # (measured on an AMD EPYC box under jit for eta_f >~ 70 Pa s; other CPUs had passed).
-    # Newton converges quadratically, so stopping at 1e-4 leaves the stage values at
-    # round-off and t_f unchanged (the test's error stays 7.6e-7, set by the step control).
+    # own tolerance misses its test on that noise; both reject step after step until
+    # max_steps (measured on an AMD EPYC box under jit for eta_f >~ 70 Pa s at rtol = 1e-8;
+    # other CPUs had passed). Newton converges quadratically, so stopping at 1e-4 leaves the
+    # stage values at round-off: t_f is unchanged where both finish, and the step's
+    # tolerance can now be tightened (it had been held at 1e-8 by this stall).
     solver = diffrax.Kvaerno5(root_finder=optx.Newton(rtol=1e-4, atol=1e-6))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field), solver, t0=jnp.zeros((), y0.dtype),
