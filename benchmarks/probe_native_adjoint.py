@@ -157,13 +157,11 @@ def check_against_autodiff(lib: ctypes.CDLL, f0: np.ndarray, tau: float) -> None
         raise SystemExit("the compiled gradient does not match autodiff")
 
 
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def elapsed(fn) -> float:
+    """Wall time of one call [s] (the callers' results are numpy or blocked JAX arrays)."""
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -205,7 +203,7 @@ def main() -> None:
         times = {k: [] for k in programs}
         for _ in range(args.repeats):
             for label, fn in programs.items():
-                times[label].append(median_time(fn, 1))
+                times[label].append(elapsed(fn))
     medians = {k: statistics.median(v) for k, v in times.items()}
     nodes = grid[0] * grid[1] * args.steps
     base = medians["compiled forward"]

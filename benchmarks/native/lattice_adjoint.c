@@ -12,11 +12,14 @@
  * (l = dL/dg' at x), u = j / rho and
  *     Q(u) = 3 V.u + 4.5 u.T.u - 1.5 u^2 A,  grad Q = 3 V + 9 T u - 3 A u,
  * dL/dh_i = (1 - omega) l_i + omega (A + Q + grad Q . (c_i - u)), scattered back along the
- * streaming, dL/dg_i(x - c_i) = dL/dh_i(x); dL/dtau = sum l_i (h_i - h_eq,i) / tau^2.
- * Each destination is written by exactly one node, so the pass is parallel as the forward.
+ * streaming, dL/dg_i(x - c_i) = dL/dh_i(x); dL/dtau = sum l_i (h_i - h_eq,i) / tau^2, where
+ * sum l_i h_eq,i = A drho + rho Q(u) comes from the same node sums (re-deriving h_eq per
+ * direction made the adjoint twice as slow). Each destination is written by exactly one
+ * node, so the pass is parallel as the forward.
  *
  * Built by benchmarks/probe_native_adjoint.py (gcc -O3 -march=native -fopenmp), called
- * through ctypes on numpy buffers. Not part of granjax: a measurement of the hardware's floor.
+ * through ctypes on numpy buffers. Not part of granjax: a measurement of what the hardware
+ * allows, for docs/inverse.md.
  */
 #include <stddef.h>
 #include <string.h>
@@ -57,6 +60,20 @@ static inline void scatter_row(float *restrict dst, const float *restrict row, i
     }
 }
 
+/* Density deviation and velocity at node y of a row's streamed populations h. */
+static inline void node_moments(int ny, const float h[Q][ny], int y, float *drho, float *ux,
+                                float *uy)
+{
+    const float d = h[0][y] + h[1][y] + h[2][y] + h[3][y] + h[4][y] + h[5][y] + h[6][y]
+                    + h[7][y] + h[8][y];
+    const float jx = h[1][y] - h[3][y] + h[5][y] - h[6][y] - h[7][y] + h[8][y];
+    const float jy = h[2][y] - h[4][y] + h[5][y] + h[6][y] - h[7][y] - h[8][y];
+    const float inv_rho = 1.0f / (d + 1.0f);
+    *drho = d;
+    *ux = jx * inv_rho;
+    *uy = jy * inv_rho;
+}
+
 /* One fused pull-stream + collide step, src -> dst, row by row: each row's streamed
  * populations are gathered into an L1-resident buffer, then the collision runs as plane
  * arithmetic over the row (vectorised), its output written straight to dst. */
@@ -69,16 +86,8 @@ static void step(const float *restrict src, float *restrict dst, int nx, int ny,
         float h[Q][ny], drho[ny], ux[ny], uy[ny];
         for (int i = 0; i < Q; ++i)
             gather_row(h[i], src + i * plane + (size_t)wrap(x - CX[i], nx) * ny, CY[i], ny);
-        for (int y = 0; y < ny; ++y) {
-            const float d = h[0][y] + h[1][y] + h[2][y] + h[3][y] + h[4][y] + h[5][y] + h[6][y]
-                            + h[7][y] + h[8][y];
-            const float jx = h[1][y] - h[3][y] + h[5][y] - h[6][y] - h[7][y] + h[8][y];
-            const float jy = h[2][y] - h[4][y] + h[5][y] + h[6][y] - h[7][y] - h[8][y];
-            const float inv_rho = 1.0f / (d + 1.0f);
-            drho[y] = d;
-            ux[y] = jx * inv_rho;
-            uy[y] = jy * inv_rho;
-        }
+        for (int y = 0; y < ny; ++y)
+            node_moments(ny, (const float (*)[ny])h, y, &drho[y], &ux[y], &uy[y]);
         for (int i = 0; i < Q; ++i) {
             float *restrict out = dst + i * plane + (size_t)x * ny;
             const float cx = CX[i], cy = CY[i], w = W[i];
@@ -114,12 +123,8 @@ static double step_adjoint(const float *restrict src, const float *restrict lam_
         }
         float dtau_row = 0.f;
         for (int y = 0; y < ny; ++y) {
-            const float d = h[0][y] + h[1][y] + h[2][y] + h[3][y] + h[4][y] + h[5][y] + h[6][y]
-                            + h[7][y] + h[8][y];
-            const float jx = h[1][y] - h[3][y] + h[5][y] - h[6][y] - h[7][y] + h[8][y];
-            const float jy = h[2][y] - h[4][y] + h[5][y] + h[6][y] - h[7][y] - h[8][y];
-            const float inv_rho = 1.0f / (d + 1.0f);
-            const float vx_ = jx * inv_rho, vy_ = jy * inv_rho;
+            float d, vx_, vy_;
+            node_moments(ny, (const float (*)[ny])h, y, &d, &vx_, &vy_);
             /* A, V, T of w l (c_x c_y = +1 for 5, 7 and -1 for 6, 8) */
             const float l0 = W[0] * l[0][y], l1 = W[1] * l[1][y], l2 = W[2] * l[2][y];
             const float l3 = W[3] * l[3][y], l4 = W[4] * l[4][y], l5 = W[5] * l[5][y];
