@@ -171,8 +171,8 @@ void lattice_forward(float *g, float *work, int nx, int ny, int steps, float tau
 /* dL/dtau and dL/dg0 (into lam) of L = sum g_T^2 over `steps` steps from g0, checkpointed in
  * segments of `segment` steps: a forward pass keeps the state at each segment start
  * (checkpoints: steps / segment states), then each segment, last first, is recomputed keeping
- * every state after its first (stack: segment - 1 states, at least 1) and the adjoint runs back over it. Returns dL/dtau;
- * *loss gets L. steps must be a multiple of segment. */
+ * every state after its first (stack: segment - 1 states, at least 1) and the adjoint runs
+ * back over it. Returns dL/dtau; *loss gets L. steps must be a multiple of segment. */
 double lattice_gradient(const float *g0, float *lam, float *lam_work, float *checkpoints,
                         float *stack, int nx, int ny, int steps, int segment, float tau,
                         double *loss)
