@@ -23,10 +23,10 @@ calls, for --steps steps:
 - the adjoint pass alone over one state re-read each step (its arithmetic, every buffer in
   the L3 cache: what the adjoint would cost if storing and reading the states were free).
 
-Measured (2026-12-14, quiet 2-core box, two runs, 100 steps): compiled forward 0.29 ms per
-step (401-405 MLUPS: its two buffers fit the 16 MB L3), XLA's 5.2-5.4x slower; the adjoint
-pass alone 1.27-1.37 forwards; the gradient 3.28-3.31x its forward with every state kept,
-3.95-3.97x with a checkpoint every 10 steps (docs/inverse.md).
+Measured (2026-12-14, quiet 2-core box, three runs, 100 steps): compiled forward 0.29 ms
+per step (401-405 MLUPS: its two buffers fit the 16 MB L3), XLA's 5.2-5.4x slower; the
+adjoint pass alone 1.27-1.37 forwards; the gradient 3.26-3.31x its forward with every state
+kept, 3.92-3.97x with a checkpoint every 10 steps (docs/inverse.md).
 
     .venv/bin/python benchmarks/probe_native_adjoint.py [--steps 100 --segments 1,2,5,10]
 """
