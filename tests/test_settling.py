@@ -24,7 +24,7 @@ def sweep(decades=6, n=13):
 
 def test_ode_travel_time_matches_exact_stokes_over_six_decades():
     """Must-show: the ODE t_f equals the exact Stokes travel time over six decades of eta_f/P
-    (the issue asks for 1 % over four); asserted 1e-6, measured up to 1.7e-8 (the
+    (the issue asks for 1 % over four); asserted 1e-7, measured up to 1.7e-8 (the
     integrator's rtol is 1e-10; at 1e-8 it was 7.6e-7, the event located on the steps' dense
     output). Every viscosity must finish within max_steps: the viscous end once stalled on
     round-off (granjax.settling.travel_time, the Newton tolerances)."""
@@ -33,7 +33,7 @@ def test_ode_travel_time_matches_exact_stokes_over_six_decades():
         params = st.make_params(P, D, RHO, eta)
         ode = float(travel(params))
         exact = float(st.stokes_travel_time(params))
-        assert ode == pytest.approx(exact, rel=1e-6), eta
+        assert ode == pytest.approx(exact, rel=1e-7), eta
 
 
 def test_exact_stokes_solution_and_its_limits():
@@ -92,7 +92,7 @@ def test_exact_travel_time_gradient_matches_finite_differences():
 @pytest.mark.slow
 def test_ode_travel_time_gradient_through_the_event():
     """d t_f / d eta_f by diffrax, differentiating through the implicit solver and the event
-    root, equals the exact gradient to 1e-4 (measured 3.5e-7 at rtol = 1e-10, 2e-5 at 1e-8:
+    root, equals the exact gradient to 1e-5 (measured 3.5e-7 at rtol = 1e-10, 2e-5 at 1e-8:
     the discretised adjoint carries the discretisation error of the sensitivity). ~30 s,
     mostly compilation."""
     def ode(eta):
@@ -102,7 +102,7 @@ def test_ode_travel_time_gradient_through_the_event():
         return st.stokes_travel_time(st.make_params(P, D, RHO, eta))
 
     eta = 0.02
-    assert float(jax.grad(ode)(eta)) == pytest.approx(float(jax.grad(exact)(eta)), rel=1e-4)
+    assert float(jax.grad(ode)(eta)) == pytest.approx(float(jax.grad(exact)(eta)), rel=1e-5)
 
 
 def test_schiller_naumann_drag_limits():
