@@ -423,8 +423,12 @@ def fits_markdown(comparison: LawComparison, infos: Sequence[RunInfo]) -> str:
                         f"{comparison.viscous_samples} samples, fewer than {MIN_FIT_SAMPLES}, "
                         "not fitted; the all-sample mu(I_v) below is outside the law's "
                         "regime.", ""]
+    outside = MU_IV_VISCOUS not in comparison.fits
     for f in list(comparison.fits.values()) + [comparison.paper]:
-        lines.append(f"| {f.law} | {_params_text(f.params)} | all | {f.overall.n} "
+        # An all-sample mu(I_v) far outside the viscous regime can have RMS >> 1 (its I_v
+        # term grows without bound): the row says so where the number is read.
+        label = f"{f.law}, outside its regime" if outside and f.law == "mu(I_v)" else f.law
+        lines.append(f"| {label} | {_params_text(f.params)} | all | {f.overall.n} "
                      f"| {f.overall.rms:.4f} | {f.overall.r2:.3f} |")
         for g, st in f.per_group.items():
             lines.append(f"| | | {infos[g].name} | {st.n} | {st.rms:.4f} | {st.r2:.3f} |")
