@@ -76,10 +76,17 @@ def build_library(directory: Path) -> ctypes.CDLL:
 def check_velocity_set() -> None:
     """The C file's velocity set and weights are granjax's D2Q9 (same order)."""
     text = SOURCE.read_text()
-    cx = [int(x) for x in text.split("CX[Q] = {")[1].split("}")[0].split(",")]
-    cy = [int(x) for x in text.split("CY[Q] = {")[1].split("}")[0].split(",")]
-    if not np.array_equal(np.asarray(LATTICE.c), np.stack([cx, cy], axis=1)):
-        raise SystemExit(f"{SOURCE.name}: velocity set differs from granjax's D2Q9")
+
+    def table(name: str) -> list[str]:
+        return text.split(f"{name}[Q] = {{")[1].split("}")[0].split(",")
+
+    cx = [int(x) for x in table("CX")]
+    cy = [int(x) for x in table("CY")]
+    w = [float(a.strip().rstrip("f")) / float(b) for a, b in
+         (term.split("/") for term in table("W"))]
+    if not (np.array_equal(np.asarray(LATTICE.c), np.stack([cx, cy], axis=1))
+            and np.allclose(np.asarray(LATTICE.w), w, rtol=1e-12)):
+        raise SystemExit(f"{SOURCE.name}: velocity set or weights differ from granjax's D2Q9")
 
 
 def pointer(array: np.ndarray):
