@@ -49,7 +49,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 # (probe_lattice_reverse imports granjax first: XLA:CPU settings before any computation)
-from probe_lattice_reverse import GRID, LATTICE, bgk_per_direction, stream  # noqa: E402
+from probe_lattice_reverse import (  # noqa: E402
+    GRID,
+    LATTICE,
+    STEPS,
+    bgk_per_direction,
+    loss_of,
+    stream,
+)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "lattice_adjoint.c"
 FLOAT_P = ctypes.POINTER(ctypes.c_float)
@@ -131,25 +138,23 @@ class NativeLattice:
                                                  self.steps, tau)
 
 
-def jax_loss(steps: int):
-    def loss(tau, f):
-        f = jax.lax.scan(lambda s, _: (bgk_per_direction(stream(s), tau), None), f, None,
-                         length=steps)[0]
-        return jnp.sum(f * f)
-    return loss
+def xla_forward(steps: int):
+    """The same lattice in JAX (granjax's per-direction BGK), jitted: (tau, f0) -> f_T."""
+    return jax.jit(lambda tau, f: jax.lax.scan(
+        lambda s, _: (bgk_per_direction(stream(s), tau), None), f, None, length=steps)[0])
 
 
 def check_against_autodiff(lib: ctypes.CDLL, f0: np.ndarray, tau: float) -> None:
-    """The compiled gradient (10 steps, segments of 5) against jax.grad in float64."""
-    native = NativeLattice(lib, steps=10, segment=5)
+    """The compiled gradient (STEPS = 10 steps, segments of 5) against jax.grad of
+    `probe_lattice_reverse.loss_of` (the same loss) in float64."""
+    native = NativeLattice(lib, steps=STEPS, segment=5)
     loss, dtau, dfield = native.gradient(f0, tau)
     forward_native = native.forward(f0, tau).copy()
     with jax.enable_x64():
-        loss64 = jax_loss(10)
         args = (jnp.float64(tau), jnp.asarray(f0, jnp.float64))
-        final = jax.jit(lambda t, f: jax.lax.scan(
-            lambda s, _: (bgk_per_direction(stream(s), t), None), f, None, length=10)[0])(*args)
-        value, (dtau_ref, dfield_ref) = jax.jit(jax.value_and_grad(loss64, (0, 1)))(*args)
+        final = xla_forward(STEPS)(*args)
+        value, (dtau_ref, dfield_ref) = jax.jit(jax.value_and_grad(
+            loss_of(bgk_per_direction), (0, 1)))(*args)
         final, dfield_ref = np.asarray(final), np.asarray(dfield_ref)
     scale = np.max(np.abs(dfield_ref))
     errors = {
@@ -191,14 +196,12 @@ def main() -> None:
         f0 = np.ascontiguousarray(0.01 * rng.standard_normal((LATTICE.q, *grid)), np.float32)
         segments = [int(s) for s in args.segments.split(",")]
         schedules = {k: NativeLattice(lib, args.steps, k, grid) for k in segments}
-        xla_forward = jax.jit(lambda t, f: jax.lax.scan(
-            lambda s, _: (bgk_per_direction(stream(s), t), None), f, None,
-            length=args.steps)[0])
+        xla = xla_forward(args.steps)
         f0_jax, tau_jax = jnp.asarray(f0), jnp.float32(tau)
-        jax.block_until_ready(xla_forward(tau_jax, f0_jax))
+        jax.block_until_ready(xla(tau_jax, f0_jax))
         programs = {
             "compiled forward": lambda: schedules[segments[0]].forward(f0, tau),
-            "XLA forward": lambda: jax.block_until_ready(xla_forward(tau_jax, f0_jax)),
+            "XLA forward": lambda: jax.block_until_ready(xla(tau_jax, f0_jax)),
             "compiled adjoint pass alone, one state re-read": lambda: schedules[
                 segments[0]].adjoint_in_cache(f0, tau),
         }
