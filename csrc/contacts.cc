@@ -59,6 +59,16 @@ inline Family<T> families(const T *q) {
  * that another job has descheduled) and 1.2 ms at best. */
 constexpr int64_t kParallelWork = int64_t(1) << 17;
 
+/* Per-call scratch, kept between calls on the calling thread: a fresh vector each call
+ * zeroed ~1.5 MB and took its page faults on the paper column, ~10 % of the kernel. Only
+ * the rows of touching pairs (flagged) are written and read, so nothing needs zeroing. */
+template <class T, int Tag>
+T *scratch(int64_t count) {
+    thread_local std::vector<T> buffer;
+    if (buffer.size() < size_t(count)) buffer.resize(size_t(count));
+    return buffer.data();
+}
+
 /* The per-member views of the operands. */
 template <int D, class T>
 struct Grains {
@@ -108,7 +118,13 @@ inline bool pair_inputs(const Grains<D, T> &g, int64_t p, ContactIn<D, T> &in,
     if (geo.j >= g.n || geo.i >= g.n || geo.j < 0 || geo.i < 0) return false;
     const int64_t i = geo.i, j = geo.j;
     for (int a = 0; a < D; ++a) geo.branch[a] = g.x[j * D + a] - g.x[i * D + a];
-    geo.dist = std::sqrt(dot<D>(geo.branch, geo.branch));
+    /* Most listed pairs are apart (the skin): reject them on the squared distance, before
+     * the square root and the divisions. The margin (16 ulps of the squared reach) keeps the
+     * test exact: every pair it rejects has (r_i + r_j) - sqrt(d2) <= 0 in T's rounding, so
+     * the pairs kept and their results are those of the reference bit for bit. */
+    const T d2 = dot<D>(geo.branch, geo.branch), reach = g.r[i] + g.r[j];
+    if (d2 > reach * reach * (T(1) + T(16) * std::numeric_limits<T>::epsilon())) return false;
+    geo.dist = std::sqrt(d2);
     for (int a = 0; a < D; ++a) in.normal[a] = geo.branch[a] / geo.dist;
     in.overlap = (g.r[i] + g.r[j]) - geo.dist;
     if (!(in.overlap > T(0))) return false;
@@ -162,99 +178,143 @@ struct Forces {
     T *force, *torque, *spring, *rolling, *wall_spring, *wall_rolling;
 };
 
+template <int D, class T>
+inline Forces<D, T> member(const Forces<D, T> &o, int64_t b, int64_t n, int64_t P, int64_t S) {
+    constexpr int A = kAngular<D>;
+    return {o.force + b * n * D, o.torque + b * n * A, o.spring + b * P * D,
+            o.rolling ? o.rolling + b * P * D : nullptr, o.wall_spring + b * n * S * D,
+            o.wall_rolling ? o.wall_rolling + b * n * S * D : nullptr};
+}
+
+/* One pair's row: its force on i (D), torque on i (A), torque on j (A); its new springs
+ * written in place. False (springs zeroed, row untouched) for a pair apart or padding. */
+template <int D, bool Rolling, class T>
+inline bool pair_row(const Grains<D, T> &g, const Forces<D, T> &out, const Family<T> &f,
+                     int64_t p, T dt, T *rw, int64_t &i, int64_t &j) {
+    constexpr int A = kAngular<D>;
+    ContactIn<D, T> in;
+    PairGeometry<D, T> geo;
+    if (!pair_inputs<D, Rolling, T>(g, p, in, geo)) {
+        for (int a = 0; a < D; ++a) out.spring[p * D + a] = T(0);
+        if constexpr (Rolling) for (int a = 0; a < D; ++a) out.rolling[p * D + a] = T(0);
+        return false;
+    }
+    i = geo.i;
+    j = geo.j;
+    Tape<D, T> tape;
+    evaluate<D, Rolling, T>(in, f.pair, f.pair_damping, dt, tape);
+    T lever_j[D], torque_j[A];
+    for (int a = 0; a < D; ++a) {
+        out.spring[p * D + a] = tape.spring[a];
+        if constexpr (Rolling) out.rolling[p * D + a] = tape.rolling[a];
+        lever_j[a] = geo.arm_j * in.normal[a];
+        rw[a] = tape.force[a];
+    }
+    cross<D, T>(lever_j, tape.force, torque_j);
+    for (int a = 0; a < A; ++a) {
+        if constexpr (Rolling) torque_j[a] -= tape.rolling_torque[a];
+        rw[D + a] = tape.torque[a];
+        rw[D + A + a] = torque_j[a];
+    }
+    return true;
+}
+
+/* a pair's row into the per-grain sums: i's side, then j's */
+template <int D, class T>
+inline void add_pair_row(const Forces<D, T> &out, int64_t i, int64_t j, const T *rw) {
+    constexpr int A = kAngular<D>;
+    for (int a = 0; a < D; ++a) out.force[i * D + a] += rw[a];
+    for (int a = 0; a < A; ++a) out.torque[i * A + a] += rw[D + a];
+    for (int a = 0; a < D; ++a) out.force[j * D + a] -= rw[a];
+    for (int a = 0; a < A; ++a) out.torque[j * A + a] += rw[D + A + a];
+}
+
+/* grain i's wall slots summed into sum (D force, A torque), their springs written */
+template <int D, bool Rolling, class T>
+inline void wall_row(const Grains<D, T> &g, const Forces<D, T> &out, const Family<T> &f,
+                     int64_t i, T dt, T *sum) {
+    constexpr int A = kAngular<D>;
+    for (int a = 0; a < D + A; ++a) sum[a] = T(0);
+    for (int64_t k = 0; k < g.slots; ++k) {
+        const int64_t s = i * g.slots + k;
+        ContactIn<D, T> in;
+        T big_omega[A];
+        if (!wall_inputs<D, Rolling, T>(g, i, k, in, big_omega)) {
+            for (int a = 0; a < D; ++a) out.wall_spring[s * D + a] = T(0);
+            if constexpr (Rolling) for (int a = 0; a < D; ++a) out.wall_rolling[s * D + a] = T(0);
+            continue;
+        }
+        Tape<D, T> tape;
+        evaluate<D, Rolling, T>(in, f.wall, f.wall_damping, dt, tape);
+        for (int a = 0; a < D; ++a) {
+            out.wall_spring[s * D + a] = tape.spring[a];
+            if constexpr (Rolling) out.wall_rolling[s * D + a] = tape.rolling[a];
+            sum[a] += tape.force[a];
+        }
+        for (int a = 0; a < A; ++a) sum[D + a] += tape.torque[a];
+    }
+}
+
+/* The per-grain sums run in one fixed order, pair by pair (i's side, then j's) in pair
+ * order, then every grain's wall sum in grain order, so the result is the same bit for bit
+ * on one thread or many. One thread (small work: the paper's column) adds each pair's row
+ * as it is made; many threads write rows and flags first and one thread adds them after. */
 template <int D, bool Rolling, class T>
 void contact_forces(const Grains<D, T> &all, const Forces<D, T> &out_all, int64_t nb, T dt) {
     constexpr int A = kAngular<D>;
     const int64_t n = all.n, P = all.pairs, S = all.slots;
-    /* per pair: force on i (D), torque on i (A), torque on j (A) */
     constexpr int row = D + 2 * A;
-    std::vector<T> pair_rows(nb * P * row), wall_rows(nb * n * (D + A));
     std::vector<Family<T>> fams(nb);
     for (int64_t b = 0; b < nb; ++b) fams[b] = families(all.q + b * kParams);
-#pragma omp parallel for schedule(static) if (nb * P > kParallelWork)
-    for (int64_t t = 0; t < nb * P; ++t) {
-        const int64_t b = t / P, p = t % P;
-        const Grains<D, T> g = member(all, b);
-        T *spring = out_all.spring + b * P * D;
-        T *rolling = Rolling ? out_all.rolling + b * P * D : nullptr;
-        T *rw = pair_rows.data() + t * row;
-        ContactIn<D, T> in;
-        PairGeometry<D, T> geo;
-        if (!pair_inputs<D, Rolling, T>(g, p, in, geo)) {
-            for (int a = 0; a < row; ++a) rw[a] = T(0);
-            for (int a = 0; a < D; ++a) spring[p * D + a] = T(0);
-            if constexpr (Rolling) for (int a = 0; a < D; ++a) rolling[p * D + a] = T(0);
-            continue;
-        }
-        const Family<T> &f = fams[b];
-        Tape<D, T> tape;
-        evaluate<D, Rolling, T>(in, f.pair, f.pair_damping, dt, tape);
-        T lever_j[D], torque_j[A];
-        for (int a = 0; a < D; ++a) {
-            spring[p * D + a] = tape.spring[a];
-            if constexpr (Rolling) rolling[p * D + a] = tape.rolling[a];
-            lever_j[a] = geo.arm_j * in.normal[a];
-            rw[a] = tape.force[a];
-        }
-        cross<D, T>(lever_j, tape.force, torque_j);
-        for (int a = 0; a < A; ++a) {
-            if constexpr (Rolling) torque_j[a] -= tape.rolling_torque[a];
-            rw[D + a] = tape.torque[a];
-            rw[D + A + a] = torque_j[a];
-        }
-    }
-#pragma omp parallel for schedule(static) if (nb * n * S > kParallelWork)
-    for (int64_t t = 0; t < nb * n; ++t) {
-        const int64_t b = t / n, i = t % n;
-        const Grains<D, T> g = member(all, b);
-        T *ws = out_all.wall_spring + b * n * S * D;
-        T *wr = Rolling ? out_all.wall_rolling + b * n * S * D : nullptr;
-        T *sum = wall_rows.data() + t * (D + A);
-        for (int a = 0; a < D + A; ++a) sum[a] = T(0);
-        const Family<T> &f = fams[b];
-        for (int64_t k = 0; k < S; ++k) {
-            const int64_t s = i * S + k;
-            ContactIn<D, T> in;
-            T big_omega[A];
-            if (!wall_inputs<D, Rolling, T>(g, i, k, in, big_omega)) {
-                for (int a = 0; a < D; ++a) ws[s * D + a] = T(0);
-                if constexpr (Rolling) for (int a = 0; a < D; ++a) wr[s * D + a] = T(0);
-                continue;
+    const bool threaded = nb * (P + n * S) > kParallelWork;
+    if (!threaded) {
+        for (int64_t b = 0; b < nb; ++b) {
+            const Grains<D, T> g = member(all, b);
+            const Forces<D, T> out = member(out_all, b, n, P, S);
+            for (int64_t k = 0; k < n * D; ++k) out.force[k] = T(0);
+            for (int64_t k = 0; k < n * A; ++k) out.torque[k] = T(0);
+            T rw[row], sum[D + A];
+            int64_t pi = 0, pj = 0;
+            for (int64_t p = 0; p < P; ++p)
+                if (pair_row<D, Rolling, T>(g, out, fams[b], p, dt, rw, pi, pj))
+                    add_pair_row<D, T>(out, pi, pj, rw);
+            for (int64_t i = 0; i < n; ++i) {
+                wall_row<D, Rolling, T>(g, out, fams[b], i, dt, sum);
+                for (int a = 0; a < D; ++a) out.force[i * D + a] += sum[a];
+                for (int a = 0; a < A; ++a) out.torque[i * A + a] += sum[D + a];
             }
-            Tape<D, T> tape;
-            evaluate<D, Rolling, T>(in, f.wall, f.wall_damping, dt, tape);
-            for (int a = 0; a < D; ++a) {
-                ws[s * D + a] = tape.spring[a];
-                if constexpr (Rolling) wr[s * D + a] = tape.rolling[a];
-                sum[a] += tape.force[a];
-            }
-            for (int a = 0; a < A; ++a) sum[D + a] += tape.torque[a];
         }
+        return;
     }
-    /* the per-grain sums, one thread per member, in a fixed order */
-#pragma omp parallel for schedule(static) if (nb * P > kParallelWork)
+    T *pair_rows = scratch<T, 0>(nb * P * row), *wall_rows = scratch<T, 1>(nb * n * (D + A));
+    uint8_t *touching = scratch<uint8_t, 2>(nb * P);
+#pragma omp parallel for collapse(2) schedule(static)
+    for (int64_t b = 0; b < nb; ++b)
+        for (int64_t p = 0; p < P; ++p) {
+            int64_t i, j;
+            touching[b * P + p] = pair_row<D, Rolling, T>(
+                member(all, b), member(out_all, b, n, P, S), fams[b], p, dt,
+                pair_rows + (b * P + p) * row, i, j);
+        }
+#pragma omp parallel for collapse(2) schedule(static)
+    for (int64_t b = 0; b < nb; ++b)
+        for (int64_t i = 0; i < n; ++i)
+            wall_row<D, Rolling, T>(member(all, b), member(out_all, b, n, P, S), fams[b], i,
+                                    dt, wall_rows + (b * n + i) * (D + A));
+#pragma omp parallel for schedule(static)
     for (int64_t b = 0; b < nb; ++b) {
         const int32_t *idx = all.idx + b * 2 * P;
-        T *force = out_all.force + b * n * D, *torque = out_all.torque + b * n * A;
-        for (int64_t k = 0; k < n * D; ++k) force[k] = T(0);
-        for (int64_t k = 0; k < n * A; ++k) torque[k] = T(0);
-        const T *rows = pair_rows.data() + b * P * row;
-        for (int64_t p = 0; p < P; ++p) {
-            const int64_t i = idx[P + p];
-            if (idx[p] >= n || i >= n || idx[p] < 0 || i < 0) continue;
-            for (int a = 0; a < D; ++a) force[i * D + a] += rows[p * row + a];
-            for (int a = 0; a < A; ++a) torque[i * A + a] += rows[p * row + D + a];
-        }
-        for (int64_t p = 0; p < P; ++p) {
-            const int64_t j = idx[p];
-            if (j >= n || idx[P + p] >= n || j < 0 || idx[P + p] < 0) continue;
-            for (int a = 0; a < D; ++a) force[j * D + a] -= rows[p * row + a];
-            for (int a = 0; a < A; ++a) torque[j * A + a] += rows[p * row + D + A + a];
-        }
-        const T *walls = wall_rows.data() + b * n * (D + A);
+        const Forces<D, T> out = member(out_all, b, n, P, S);
+        for (int64_t k = 0; k < n * D; ++k) out.force[k] = T(0);
+        for (int64_t k = 0; k < n * A; ++k) out.torque[k] = T(0);
+        const T *rows = pair_rows + b * P * row;
+        const uint8_t *on = touching + b * P;
+        for (int64_t p = 0; p < P; ++p)
+            if (on[p]) add_pair_row<D, T>(out, idx[P + p], idx[p], rows + p * row);
+        const T *walls = wall_rows + b * n * (D + A);
         for (int64_t i = 0; i < n; ++i) {
-            for (int a = 0; a < D; ++a) force[i * D + a] += walls[i * (D + A) + a];
-            for (int a = 0; a < A; ++a) torque[i * A + a] += walls[i * (D + A) + D + a];
+            for (int a = 0; a < D; ++a) out.force[i * D + a] += walls[i * (D + A) + a];
+            for (int a = 0; a < A; ++a) out.torque[i * A + a] += walls[i * (D + A) + D + a];
         }
     }
 }
@@ -288,7 +348,8 @@ void contact_forces_adjoint(const Grains<D, T> &all, const T *force_cot_all,
     /* per pair: the branch's (D), the relative velocity's (D), omega_i's, omega_j's (A),
      * r_i, r_j, m_i, m_j, and the 7 law parameters' cotangents */
     constexpr int row = 2 * D + 2 * A + 4 + 7;
-    std::vector<T> pair_rows(nb * P * row), wall_params(nb * n * 7);
+    T *pair_rows = scratch<T, 3>(nb * P * row), *wall_params = scratch<T, 4>(nb * n * 7);
+    uint8_t *touching = scratch<uint8_t, 5>(nb * P);
     std::vector<Family<T>> fams(nb);
     for (int64_t b = 0; b < nb; ++b) fams[b] = families(all.q + b * kParams);
 #pragma omp parallel for schedule(static) if (nb * P > kParallelWork)
@@ -298,15 +359,16 @@ void contact_forces_adjoint(const Grains<D, T> &all, const T *force_cot_all,
         const T *fc = force_cot_all + b * n * D, *tc = torque_cot_all + b * n * A;
         T *bspring_out = out_all.spring + b * P * D;
         T *brolling_out = Rolling ? out_all.rolling + b * P * D : nullptr;
-        T *rw = pair_rows.data() + t * row;
-        for (int a = 0; a < row; ++a) rw[a] = T(0);
+        T *rw = pair_rows + t * row;
         ContactIn<D, T> in;
         PairGeometry<D, T> geo;
-        if (!pair_inputs<D, Rolling, T>(g, p, in, geo)) {
+        touching[t] = pair_inputs<D, Rolling, T>(g, p, in, geo);
+        if (!touching[t]) {
             for (int a = 0; a < D; ++a) bspring_out[p * D + a] = T(0);
             if constexpr (Rolling) for (int a = 0; a < D; ++a) brolling_out[p * D + a] = T(0);
             continue;
         }
+        for (int a = 0; a < row; ++a) rw[a] = T(0);
         const int64_t i = geo.i, j = geo.j;
         const Family<T> &f = fams[b];
         Tape<D, T> tape;
@@ -385,7 +447,7 @@ void contact_forces_adjoint(const Grains<D, T> &all, const T *force_cot_all,
         const T *fc = force_cot_all + (b * n + i) * D, *tc = torque_cot_all + (b * n + i) * A;
         T *bx = out_all.x + t * D, *bv = out_all.v + t * D, *bw = out_all.w + t * A;
         T &br = out_all.r[t], &bm = out_all.m[t];
-        T *q = wall_params.data() + t * 7;
+        T *q = wall_params + t * 7;
         for (int a = 0; a < D; ++a) bx[a] = bv[a] = T(0);
         for (int a = 0; a < A; ++a) bw[a] = T(0);
         for (int a = 0; a < 7; ++a) q[a] = T(0);
@@ -452,10 +514,11 @@ void contact_forces_adjoint(const Grains<D, T> &all, const T *force_cot_all,
         T *bx = out_all.x + b * n * D, *bv = out_all.v + b * n * D, *bw = out_all.w + b * n * A;
         T *br = out_all.r + b * n, *bm = out_all.m + b * n, *bq = out_all.q + b * kParams;
         for (int a = 0; a < kParams; ++a) bq[a] = T(0);
-        const T *rows = pair_rows.data() + b * P * row;
+        const T *rows = pair_rows + b * P * row;
+        const uint8_t *on = touching + b * P;
         for (int64_t p = 0; p < P; ++p) {
+            if (!on[p]) continue;  /* a pair apart has zero cotangents */
             const int64_t j = idx[p], i = idx[P + p];
-            if (j >= n || i >= n || j < 0 || i < 0) continue;
             const T *rw = rows + p * row;
             for (int a = 0; a < D; ++a) {
                 bx[i * D + a] -= rw[a];
@@ -474,7 +537,7 @@ void contact_forces_adjoint(const Grains<D, T> &all, const T *force_cot_all,
             const T *q = rw + 2 * D + 2 * A + 4;
             add(bq, LawParams<T>{q[0], q[1], q[2], q[3], q[4], q[5], q[6]}, false);
         }
-        const T *wq = wall_params.data() + b * n * 7;
+        const T *wq = wall_params + b * n * 7;
         for (int64_t i = 0; i < n; ++i) {
             const T *q = wq + i * 7;
             add(bq, LawParams<T>{q[0], q[1], q[2], q[3], q[4], q[5], q[6]}, true);

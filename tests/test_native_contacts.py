@@ -336,6 +336,41 @@ def test_vmap_is_one_launch_equal_to_members():
             np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b))
 
 
+def test_threaded_batch_equals_serial_members():
+    """A batch big enough for the kernel's threaded path (members x (pair slots + wall
+    slots) above csrc/contacts.cc's kParallelWork = 2^17: rows and flags first, one sum pass
+    after) against each member alone, which takes the serial path (each pair's row added as
+    it is made): forces, torques and springs equal bit for bit, forward and transpose, since
+    both add in one order (pair by pair, i's side then j's, then the walls)."""
+    static, params, state = scene(3, rolling=True)
+    n, pairs = state.position.shape[0], state.neighbours.idx.shape[1]
+    slots = state.wall_spring.shape[1]
+    members = (1 << 17) // (pairs + n * slots) + 2
+    frictions = jnp.linspace(0.2, 0.6, members)
+    kernel = kernel_of(static.dim, static.dtype, static.rolling, static.dt)
+    idx = state.neighbours.idx
+    stateless = dataclasses.replace(state, neighbours=None)
+
+    def forces(mu, velocity):
+        p = dataclasses.replace(params, friction=mu)
+        return _native_forces(static, kernel, p, stateless, state.position, velocity,
+                              state.angular_velocity, state.time, idx, state.pair_spring,
+                              state.pair_rolling)
+
+    def with_vjp(mu, velocity):
+        out, pullback = jax.vjp(forces, mu, velocity)
+        return out, pullback(jax.tree_util.tree_map(jnp.ones_like, out))
+
+    velocities = jnp.broadcast_to(state.velocity, (members,) + state.velocity.shape)
+    together = jax.jit(jax.vmap(with_vjp))(frictions, velocities)
+    alone_fn = jax.jit(with_vjp)
+    for k in (0, members // 2, members - 1):
+        alone = alone_fn(frictions[k], state.velocity)
+        for a, b in zip(jax.tree_util.tree_leaves(together), jax.tree_util.tree_leaves(alone),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b))
+
+
 @pytest.mark.slow
 def test_native_steps_bitwise_repeatable():
     """The same 10 native steps and their gradient twice: equal bit for bit (every sum over
