@@ -107,35 +107,55 @@ def write_liggghts_data(scene: collapse.CollapseScene, path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+class LiggghtsRunner:
+    """One LIGGGHTS run of the same grains, law, dt and walls per call, returning its
+    particle-steps per second (the deck's loop time: contacts and integration only); the
+    data file is written once. None from `make` where LIGGGHTS is not installed."""
+
+    def __init__(self, binary: str, scene: collapse.CollapseScene, n_steps: int):
+        p = scene.params
+        k_n = float(p.normal_stiffness)
+        mean_mass = float(np.mean(np.asarray(scene.state.mass)))
+        gamma_n = float(damping_coefficient(float(p.restitution), k_n, 0.5 * mean_mass))
+        self._tmp = tempfile.TemporaryDirectory()
+        data = Path(self._tmp.name) / "column.data"
+        write_liggghts_data(scene, data)
+        self._command = [
+            binary, "-in", str(DECKS / "in.collapse"), "-log", "none", "-echo", "none",
+            "-var", "data", str(data), "-var", "nsteps", str(n_steps),
+            "-var", "kn", f"{k_n:.10g}",
+            "-var", "kt", f"{float(p.stiffness_ratio) * k_n:.10g}",
+            "-var", "gn", f"{gamma_n:.10g}", "-var", "mu", f"{float(p.friction):.10g}",
+            "-var", "dt", f"{scene.static.dt:.10g}"]
+
+    @classmethod
+    def make(cls, scene: collapse.CollapseScene, n_steps: int) -> LiggghtsRunner | None:
+        binary = liggghts_binary()
+        return None if binary is None else cls(binary, scene, n_steps)
+
+    def __call__(self) -> float:
+        out = subprocess.run(self._command, cwd=self._tmp.name, capture_output=True,
+                             text=True, check=False, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        match = re.search(r"Loop time of ([0-9.eE+-]+) on 1 procs for (\d+) steps with "
+                          r"(\d+) atoms", out.stdout)
+        if match is None:
+            raise RuntimeError("LIGGGHTS failed:\n" + out.stdout[-2000:] + out.stderr)
+        seconds, steps, atoms = float(match[1]), int(match[2]), int(match[3])
+        return atoms * steps / seconds
+
+    def close(self) -> None:
+        self._tmp.cleanup()
+
+
 def time_liggghts(scene: collapse.CollapseScene, n_steps: int, repeats: int) -> float | None:
     """Median LIGGGHTS particle-steps/s for the same grains, law, dt and walls."""
-    binary = liggghts_binary()
-    if binary is None:
+    runner = LiggghtsRunner.make(scene, n_steps)
+    if runner is None:
         return None
-    p = scene.params
-    k_n = float(p.normal_stiffness)
-    mean_mass = float(np.mean(np.asarray(scene.state.mass)))
-    gamma_n = float(damping_coefficient(float(p.restitution), k_n, 0.5 * mean_mass))
-    rates = []
-    with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "column.data"
-        write_liggghts_data(scene, data)
-        for _ in range(repeats + 1):  # the first run warms the file cache
-            out = subprocess.run(
-                [binary, "-in", str(DECKS / "in.collapse"), "-log", "none", "-echo", "none",
-                 "-var", "data", str(data), "-var", "nsteps", str(n_steps),
-                 "-var", "kn", f"{k_n:.10g}",
-                 "-var", "kt", f"{float(p.stiffness_ratio) * k_n:.10g}",
-                 "-var", "gn", f"{gamma_n:.10g}", "-var", "mu", f"{float(p.friction):.10g}",
-                 "-var", "dt", f"{scene.static.dt:.10g}"],
-                cwd=tmp, capture_output=True, text=True, check=False,
-                env=dict(os.environ, OMP_NUM_THREADS="1"))
-            match = re.search(r"Loop time of ([0-9.eE+-]+) on 1 procs for (\d+) steps with "
-                              r"(\d+) atoms", out.stdout)
-            if match is None:
-                raise RuntimeError("LIGGGHTS failed:\n" + out.stdout[-2000:] + out.stderr)
-            seconds, steps, atoms = float(match[1]), int(match[2]), int(match[3])
-            rates.append(atoms * steps / seconds)
+    try:
+        rates = [runner() for _ in range(repeats + 1)]  # the first run warms the file cache
+    finally:
+        runner.close()
     return float(np.median(rates[1:]))
 
 

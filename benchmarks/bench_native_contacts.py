@@ -16,9 +16,12 @@ call, the programs of both backends alternating so that a change of load hits bo
 Then the split of one xla step (`--profile`): the contact forces alone (gathers, law,
 segment-sum scatter) against the whole step, to say what the kernel covers. LIGGGHTS
 (benchmarks/bench_dem.py's deck and data file, same grains, law, dt and walls, 1 process)
-runs the 3D scene in the same run when it is installed.
+runs the 3D scene in the same run when it is installed, alternating with the native forward
+over the same 4 x --steps steps (`--peer-repeats` pairs): the ratio is the median of the
+pairs' ratios, with their range.
 
     .venv/bin/python benchmarks/bench_native_contacts.py [--steps 200] [--repeats 3]
+        [--peer-repeats 5]
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from _common import ROOT  # noqa: E402
-from bench_dem import time_liggghts  # noqa: E402
+from bench_dem import LiggghtsRunner  # noqa: E402
 
 from granjax.config import Document, load_toml  # noqa: E402
 from granjax.dem.model import (  # noqa: E402
@@ -153,12 +156,42 @@ def alternating_medians(progs: dict, repeats: int) -> dict:
     return {k: statistics.median(v) for k, v in samples.items()}
 
 
+def peer_ratios(scene: collapse.CollapseScene, steps: int, repeats: int) -> dict | None:
+    """The native forward and LIGGGHTS over the same `steps` steps from the release,
+    alternating (native, LIGGGHTS) `repeats` times after a warm-up of each, so that a change
+    of this shared machine's speed hits both alike: the rates' medians and the median and
+    range of the per-pair ratios. None without LIGGGHTS or the native kernels."""
+    static = dataclasses.replace(scene.static, backend="native")
+    runner = LiggghtsRunner.make(scene, steps)
+    if runner is None or contacts_backend_in_use(static) != "native":
+        return None
+    step = make_dem(static)[1]
+    forward = jax.jit(lambda p, s: scan_steps(step, p, s, steps))
+    p, s, n = scene.params, scene.state, scene.packing.count
+    try:
+        jax.block_until_ready(forward(p, s))
+        runner()
+        native, peer = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(forward(p, s))
+            native.append(n * steps / (time.perf_counter() - t0))
+            peer.append(runner())
+    finally:
+        runner.close()
+    ratios = [a / b for a, b in zip(native, peer, strict=True)]
+    return {"native": statistics.median(native), "liggghts": statistics.median(peer),
+            "ratio": statistics.median(ratios), "low": min(ratios), "high": max(ratios)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scenes", default="3d,2d")
     parser.add_argument("--no-liggghts", action="store_true")
+    parser.add_argument("--peer-repeats", type=int, default=5,
+                        help="alternating native / LIGGGHTS pairs of 4 x --steps steps")
     parser.add_argument("--profile", action="store_true", help="also split one xla step")
     args = parser.parse_args(argv)
     print(f"jax {jax.__version__}, {os.cpu_count()} cores, load average "
@@ -178,26 +211,35 @@ def main(argv: list[str] | None = None) -> int:
         rate = {k: n * args.steps / v for k, v in measured.items()}
         ligg = None
         if name == "3d" and not args.no_liggghts:
-            ligg = time_liggghts(scene, args.steps * 4, args.repeats)
+            ligg = peer_ratios(scene, args.steps * 4, args.peer_repeats)
         rows.append((name, n, scene.static.dt, rate, ligg))
         print(f"{name}: {n} grains, dt {scene.static.dt:.3g} s, rolling "
               f"{scene.static.rolling}", flush=True)
 
     print("\nparticle-steps per second [M] (gradient: of 3 parameters through the steps)")
     print("| scene | grains | forward xla | forward native | native / xla | gradient xla | "
-          "gradient native | native / xla | LIGGGHTS 1 proc | native / LIGGGHTS |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, n, _, rate, ligg in rows:
+          "gradient native | native / xla |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, n, _, rate, _ in rows:
         fx, fn = rate.get(("forward", "xla")), rate.get(("forward", "native"))
         gx, gn = rate.get(("gradient", "xla")), rate.get(("gradient", "native"))
         if fn is None or gn is None:
             print(f"| {name} | {n} | {fx / 1e6:.3f} | (native not built) | | {gx / 1e6:.3f} "
-                  "| | | | |")
+                  "| | |")
             continue
-        lg = f"{ligg / 1e6:.3f}" if ligg else "-"
-        lr = f"{fn / ligg:.2f}" if ligg else "-"
         print(f"| {name} | {n} | {fx / 1e6:.3f} | {fn / 1e6:.3f} | {fn / fx:.2f}x | "
-              f"{gx / 1e6:.3f} | {gn / 1e6:.3f} | {gn / gx:.2f}x | {lg} | {lr} |")
+              f"{gx / 1e6:.3f} | {gn / 1e6:.3f} | {gn / gx:.2f}x |")
+    for name, _, _, _, ligg in rows:
+        if name != "3d" or args.no_liggghts:
+            continue
+        if ligg is None:
+            print("\nLIGGGHTS or the native kernels missing: no peer figure")
+            continue
+        print(f"\n{name} native forward against LIGGGHTS 3.8 (1 process), {args.steps * 4} "
+              f"steps from the release, {args.peer_repeats} alternating pairs: native "
+              f"{ligg['native'] / 1e6:.3f} M, LIGGGHTS {ligg['liggghts'] / 1e6:.3f} M "
+              f"(medians); native / LIGGGHTS {ligg['ratio']:.2f} (median of the pairs' "
+              f"ratios, range {ligg['low']:.2f}-{ligg['high']:.2f}; target >= 1)")
     print(f"(load average {os.getloadavg()[0]:.2f} at the end)")
     return 0
 
