@@ -131,7 +131,8 @@ def _drift(v: np.ndarray, window: int) -> float:
 
 def _settle(*, d_lu: float, cells: tuple[int, int, int], tau: float, weight_fn, rho_ratio: float,
             walled: bool, collision: str = "bgk", dtype: str = "float32", chunk: int = 200,
-            max_steps: int = 4000, window: int = 600, steady_tol: float = 2e-3) -> Settled:
+            max_steps: int = 4000, window: int = 600, steady_tol: float = 2e-3,
+            backend: str = "xla") -> Settled:
     """Run one settling sphere until terminal; gravity along -y.
 
     weight_fn(d [m]) -> W' [N] (the target-Re choice). Periodic (walled=False): stops when the
@@ -154,7 +155,7 @@ def _settle(*, d_lu: float, cells: tuple[int, int, int], tau: float, weight_fn, 
         walls = ()
         start = [0.5 * b for b in box]
     fs = FluidStatic(lattice=D3Q19, shape=shape, collision=CollisionModel(collision),
-                     dtype=dtype, solid=solid, forced=not walled)
+                     dtype=dtype, solid=solid, forced=not walled, backend=backend)
     ds = DEMStatic(dim=3, box=box, dt=dt, max_radius=radius, walls=walls, dtype="float64")
     weight = weight_fn(d)
     rho_s = rho_ratio * RHO_F
@@ -295,7 +296,12 @@ def test_settling_sphere_re1_periodic():
 
 def _tall_box_case(re_target: float, d_lu: float, width_d: int, height_d: int, tau: float,
                    rho_ratio: float, max_steps: int, window: int):
-    """Laterally periodic tall box; returns (U / U_CGW, U / U_SN, measured Re, result)."""
+    """Laterally periodic tall box; returns (U / U_CGW, U / U_SN, measured Re, result).
+
+    On the native backend (the compiled lattice and coupling kernels, about 2x the xla step
+    in 3D, docs/lbm.md; the xla backend where they are not built): these two are the slow
+    tier's longest lattice runs, and they check the kernels against the published drag
+    curve; the periodic cases above keep the xla backend."""
     def weight_fn(d):
         u = re_target * NU / d
         return 3 * math.pi * RHO_F * NU * d * u * schiller_naumann(re_target)
@@ -303,7 +309,7 @@ def _tall_box_case(re_target: float, d_lu: float, width_d: int, height_d: int, t
     width, height = int(width_d * d_lu), int(height_d * d_lu)
     res = _settle(d_lu=d_lu, cells=(width, height, width), tau=tau, weight_fn=weight_fn,
                   rho_ratio=rho_ratio, walled=True, chunk=100, max_steps=max_steps,
-                  window=window)
+                  window=window, backend="native")
     u_cgw = terminal_velocity(clift_grace_weber, res.weight, res.d)
     u_sn = schiller_naumann_velocity(res.weight, res.d)
     re = res.relative * res.d / NU
@@ -319,7 +325,8 @@ def test_settling_sphere_re30_tall_box():
     velocity within 5 % of the standard drag curve (Clift, Grace & Weber 1978).
 
     Measured: U / U_CGW = 0.981 at Re 28.6 (U / U_SN = 0.954), 1800 steps, 305 s of CPU
-    here. Causes of the old 6 d-wide result (U / U_SN = 0.937), measured with
+    here (xla); native (2026-12-24): 0.9809 and 0.9542 at Re 28.63, 121 s of stepping, the
+    test 153 s. Causes of the old 6 d-wide result (U / U_SN = 0.937), measured with
     out/settling_sphere/probe.py: the lateral period's return flow (U / U_SN = 0.937, 0.950,
     0.954 at W = 6, 9, 12 d; a W^-2 fit puts the unbounded value at 0.960, so -2.6 % at 6 d
     and -0.6 % here, against the counterflow estimate 2.5 % and 0.6 %); Schiller-Naumann's
@@ -342,7 +349,9 @@ def test_settling_sphere_re10_tall_box():
     diameter, BGK tau = 0.575 (U = 0.040 lu), rho_s / rho_f = 1.2: within 5 % of the
     standard drag curve (Clift, Grace & Weber 1978) and of Schiller-Naumann.
 
-    Measured: U / U_CGW = 0.991, U / U_SN = 0.972 at Re 9.72 (2500 steps, 233 s of CPU here).
+    Measured: U / U_CGW = 0.991, U / U_SN = 0.972 at Re 9.72 (2500 steps, 233 s of CPU here,
+    xla); native (2026-12-24): 0.9912 and 0.9721 at Re 9.72, 114 s of stepping, the test
+    152 s (292 s on xla in a clean clone's slow tier).
     In the former 6 d wide box it was U / U_SN = 0.950 at Re 9.5: the return flow is larger
     at low Re (estimate 5.0 % of U at W = 6 d, 2.1 % at 9 d; the measured +2.3 % from 6 d to
     9 d gives 4.2 % and 1.9 % with the W^-2 law). Schiller-Naumann is 2.5 % below the
