@@ -15,6 +15,10 @@ staircase, the best, 1.8x). Kept as a strict xfail: it fails today by the measur
 and a coupling that meets the bound turns it into an error to be updated. It runs on request
 (`GRANJAX_PERMEABILITY_CHECK=1 pytest -m slow tests/test_paper_3d_permeability.py`): 5-7
 minutes to confirm a known failure would put the slow tier over its budget.
+
+The packing itself meets the bound: with link-wise interpolated bounce-back on the exact
+spheres the same window gives k / k_KC = 0.899 at 6 cells per d
+(tests/test_link_bounce_back.py, slow); the excess here is the coupling's.
 """
 
 import os
