@@ -11,9 +11,10 @@
  *   walls (threads over grains): slot k of grain i from the wall geometry computed in JAX
  *   (granjax.dem.walls.wall_geometry: normal, distance, wall velocity), m_eff = m_i,
  *   a' = arm = distance, with the wall restitution and friction.
- *   per-grain sum (one thread, in a fixed order: every pair's i side in pair order, then
- *   every j side, then the wall slots in order), so the result is the same bit for bit on
- *   any number of threads.
+ *   per-grain sum (one thread, in a fixed order: pair by pair in pair order, i's side then
+ *   j's, then each grain's wall sum in grain order), so the result is the same bit for bit
+ *   on any number of threads; on one thread (small work) each pair's row is added as it is
+ *   made, on many the rows and touching flags are written first and summed after.
  * Transpose: the same passes backwards. Each pair and each grain's wall slots write their
  * cotangents to their own slot (threads), then one thread adds the pairs' shares to both
  * grains and sums the parameter cotangents, in pair order then grain order.
