@@ -351,7 +351,8 @@ def test_settling_sphere_re10_tall_box():
 
     Measured: U / U_CGW = 0.991, U / U_SN = 0.972 at Re 9.72 (2500 steps, 233 s of CPU here,
     xla); native (2026-12-24): 0.9912 and 0.9721 at Re 9.72, 114 s of stepping, the test
-    152 s (292 s on xla in a clean clone's slow tier).
+    152 s (84 s with OMP_NUM_THREADS=1, as the test workers run it; 292 s on xla in a clean
+    clone's slow tier).
     In the former 6 d wide box it was U / U_SN = 0.950 at Re 9.5: the return flow is larger
     at low Re (estimate 5.0 % of U at W = 6 d, 2.1 % at 9 d; the measured +2.3 % from 6 d to
     9 d gives 4.2 % and 1.9 % with the W^-2 law). Schiller-Naumann is 2.5 % below the
