@@ -165,16 +165,15 @@ def peer_ratios(scene: collapse.CollapseScene, steps: int, repeats: int) -> dict
     runner = LiggghtsRunner.make(scene, steps)
     if runner is None or contacts_backend_in_use(static) != "native":
         return None
-    step = make_dem(static)[1]
-    forward = jax.jit(lambda p, s: scan_steps(step, p, s, steps))
-    p, s, n = scene.params, scene.state, scene.packing.count
+    forward = programs(scene, "native", steps)[("forward", "native")]
+    n = scene.packing.count
     try:
-        jax.block_until_ready(forward(p, s))
+        jax.block_until_ready(forward())
         runner()
         native, peer = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(forward(p, s))
+            jax.block_until_ready(forward())
             native.append(n * steps / (time.perf_counter() - t0))
             peer.append(runner())
     finally:

@@ -48,8 +48,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.lbm.collision import MAGIC_POISEUILLE
+from granjax.lbm.collision import MAGIC_POISEUILLE, omega_minus_from_magic, viscosity_from_tau
+from granjax.lbm.equilibrium import equilibrium
 from granjax.lbm.lattice import D3Q19
+from granjax.lbm.reference import guo_source
+from granjax.lbm.stream import stream
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,11 +103,12 @@ SCHEMES = ("bouzidi", "cli")
 
 
 def sphere_links(centres: np.ndarray, radii: np.ndarray, shape: Sequence[int],
-                 lattice=D3Q19, scheme: str = "bouzidi") -> LinkGeometry:
+                 scheme: str = "bouzidi") -> LinkGeometry:
     """The solid nodes and the cut links of fixed spheres in a periodic box (node units);
     `scheme` the interpolation (module docstring)."""
     if scheme not in SCHEMES:
         raise ValueError(f"scheme = {scheme!r}: one of {', '.join(SCHEMES)}")
+    lattice = D3Q19
     centres = np.asarray(centres, np.float64)
     radii = np.asarray(radii, np.float64)
     shape = tuple(int(n) for n in shape)
@@ -179,41 +183,32 @@ def _near_spheres(x: np.ndarray, centres: np.ndarray, radii: np.ndarray, count: 
     return out
 
 
-def make_step(geo: LinkGeometry, tau: float, force: float, lattice=D3Q19,
-              magic: float = MAGIC_POISEUILLE, dtype=jnp.float64):
+def make_step(geo: LinkGeometry, tau: float, force: float,
+              magic: float = MAGIC_POISEUILLE):
     """One TRT step with the body force `force` [lu] along x on the fluid and the cut
-    links' interpolated bounce-back; returns step(f) -> f."""
-    cvec = np.asarray(lattice.c)
-    w = jnp.asarray(lattice.w, dtype)
+    links' interpolated bounce-back; returns step(f) -> f. The bulk is the project's own
+    lattice (equilibrium, Guo's source with each parity's rate, pull streaming); only the
+    cut links are new here."""
+    lattice = D3Q19
+    w = jnp.asarray(lattice.w)[:, None, None, None]
     opp = np.asarray(lattice.opp)
-    c = jnp.asarray(cvec, dtype)
+    c = jnp.asarray(np.asarray(lattice.c), jnp.float64)
     omega_p = 1.0 / tau
-    omega_m = 1.0 / (0.5 + magic / (tau - 0.5))
-    fluid = jnp.asarray(~geo.solid, dtype)
+    omega_m = omega_minus_from_magic(omega_p, magic)
+    fluid = jnp.asarray(~geo.solid)
     cut = jnp.asarray(geo.cut)
-    a, b, cc = (jnp.asarray(x, dtype) for x in (geo.a, geo.b, geo.c))
-    g = jnp.asarray([force, 0.0, 0.0], dtype)
-    shifts = [tuple(int(s) for s in cvec[i]) for i in range(lattice.q)]
-    cg = jnp.einsum("qd,d->q", c, g)
-
-    def equilibrium(rho, u):
-        cu = jnp.einsum("qd,d...->q...", c, u)
-        uu = jnp.sum(u * u, axis=0)
-        return w[:, None, None, None] * rho * (1 + 3 * cu + 4.5 * cu * cu - 1.5 * uu)
+    a, b, cc = (jnp.asarray(x) for x in (geo.a, geo.b, geo.c))
+    g = jnp.asarray([force, 0.0, 0.0])[:, None, None, None]
 
     def step(f):
         rho = jnp.sum(f, axis=0)
-        j = jnp.einsum("qd,q...->d...", c, f)
-        u = (j + 0.5 * g[:, None, None, None] * rho) / rho
-        feq = equilibrium(rho, u)
-        f_opp, feq_opp = f[opp], feq[opp]
-        sym, asym = 0.5 * (f + f_opp), 0.5 * (f - f_opp)
-        sym_eq, asym_eq = 0.5 * (feq + feq_opp), 0.5 * (feq - feq_opp)
-        source = (1 - 0.5 * omega_m) * 3 * w[:, None, None, None] * cg[:, None, None, None] * rho
-        post = f - omega_p * (sym - sym_eq) - omega_m * (asym - asym_eq) + source
-        post = jnp.where(fluid[None] > 0, post, w[:, None, None, None])
-        pulled = jnp.stack([jnp.roll(post[i], shifts[i], axis=(0, 1, 2))
-                            for i in range(lattice.q)])
+        u = (jnp.einsum("qd,q...->d...", c, f) + 0.5 * g * rho) / rho
+        feq = equilibrium(lattice, rho, u)
+        neq, neq_opp = f - feq, (f - feq)[opp]
+        post = (f - omega_p * 0.5 * (neq + neq_opp) - omega_m * 0.5 * (neq - neq_opp)
+                + guo_source(lattice, u, g * rho, omega_p, omega_m))
+        post = jnp.where(fluid[None], post, w)
+        pulled = stream(lattice, post)
         # link (x, i) cut: the population along opp[i] re-enters x from the surface
         bounced = a * post + b * pulled + cc * post[opp]
         # opp is an involution: population k re-enters from link (x, opp[k])
@@ -232,10 +227,10 @@ class Permeability:
 
 
 def permeability(geo: LinkGeometry, tau: float, *, force: float = 1e-6, chunk: int = 200,
-                 max_steps: int = 20000, steady: float = 1e-5,
-                 lattice=D3Q19) -> Permeability:
+                 max_steps: int = 20000, steady: float = 1e-5) -> Permeability:
     """Run the fixed bed from rest to a steady Darcy flux; k = nu U / g [cells^2]."""
-    step = make_step(geo, tau, force, lattice)
+    lattice = D3Q19
+    step = make_step(geo, tau, force)
     shape = geo.solid.shape
     f = jnp.broadcast_to(jnp.asarray(lattice.w, jnp.float64)[:, None, None, None],
                          (lattice.q,) + shape)
@@ -262,6 +257,6 @@ def permeability(geo: LinkGeometry, tau: float, *, force: float = 1e-6, chunk: i
             if change < steady:
                 break
         previous = u
-    nu = (tau - 0.5) / 3.0
+    nu = viscosity_from_tau(lattice, tau)
     return Permeability(k=nu * u / force, superficial=u,
                         porosity_nodes=float(1 - geo.solid.mean()), steps=steps, change=change)
