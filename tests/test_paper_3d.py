@@ -264,3 +264,36 @@ def test_sphere_settling_in_a_closed_box_against_ten_cate_2002(tmp_path):
     assert abs(v[peak] / measured - 1) < 0.10
     assert peak < len(v) - 1 and v[-1] < v[peak]           # a peak, not still accelerating
     assert height.min() > 0.5 * d                           # stayed above the floor
+
+
+def test_3d_fluid_snapshot_draws_the_mid_depth_plane(tmp_path):
+    """`granjax run` of a 3D immersed scene ends with the fluid snapshot (collapse_plots):
+    it took a 2D frame's (2, nx, ny) velocity and failed on a 3D (3, nx, ny, nz) one after
+    the whole run (found on a 0.1 Pa s paper run, 2026-12-24). Now the node plane nearest
+    mid-depth is drawn: its in-plane velocity and pressure, and the spheres it cuts as discs
+    of radius sqrt(r^2 - dz^2); a sphere clear of the plane is left out."""
+    from granjax.plots.immersed import fluid_snapshot, mid_depth_section
+
+    tank = np.array([0.04, 0.03, 0.02])
+    nx, ny, nz = 20, 15, 10                       # dx = 2 mm; mid plane k = 5, z = 11 mm
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((2, 3, nx, ny, nz)).astype(np.float32) * 0.01
+    p = rng.standard_normal((2, nx, ny, nz)).astype(np.float32)
+    position = np.array([[0.01, 0.01, 0.011], [0.02, 0.01, 0.012], [0.03, 0.01, 0.002]])
+    radius = np.array([0.002, 0.002, 0.002])
+    path = tmp_path / "fake_3d.h5"
+    with h5py.File(path, "w") as fh:
+        fh["time"] = np.array([0.0, 0.3])
+        fh["radius"] = radius
+        fh["frames/fluid_velocity"] = u
+        fh["frames/fluid_pressure_mean"] = p
+        fh["frames/position"] = np.stack([position, position])
+        fh.attrs["tank"] = tank
+    cut_u, cut_p, centres, section, z = mid_depth_section(u[1], p[1], position, radius, tank)
+    assert z == pytest.approx(0.011)
+    assert cut_u.shape == (2, nx, ny) and cut_p.shape == (nx, ny)
+    np.testing.assert_array_equal(cut_u, u[1, :2, :, :, 5])
+    np.testing.assert_allclose(section, [0.002, np.sqrt(0.002 ** 2 - 0.001 ** 2)])
+    np.testing.assert_array_equal(centres, position[:2, :2])
+    png = fluid_snapshot(path, tmp_path)
+    assert png is not None and png.stat().st_size > 10_000

@@ -2,7 +2,9 @@
 
 - `fluid_snapshot`: the frame nearest a time (default 0.3 s, the paper's Fig. 2b): fluid
   speed as a colour field with velocity arrows, the grains drawn over it as discs; below,
-  the pressure averaged over the frame interval (where recorded).
+  the pressure averaged over the frame interval (where recorded). A 3D run is drawn in its
+  mid-depth plane: the in-plane velocity there, and the spheres that plane cuts as the
+  discs of their sections.
 - `compare_fronts`: front position (x_f - L_i) / L_i against t for several runs (dry and
   the four viscosities) on one plot.
 - `compare_deposits`: the final deposits of several runs stacked, same axes.
@@ -30,6 +32,21 @@ def _discs(ax, position: np.ndarray, radius: np.ndarray, **style) -> None:
                                         offset_transform=ax.transData, **style))
 
 
+def mid_depth_section(u: np.ndarray, mean_p: np.ndarray | None, position: np.ndarray,
+                      radius: np.ndarray, tank: np.ndarray):
+    """A 3D frame cut at the node plane nearest mid-depth: the in-plane fluid velocity
+    (2, nx, ny), the pressure there, and the spheres the plane cuts, as (x, y) centres with
+    their section radii sqrt(r^2 - dz^2). Returns (u, mean_p, position, radius, z)."""
+    nz = u.shape[-1]
+    k = nz // 2
+    z = (k + 0.5) * tank[2] / nz
+    dz = position[:, 2] - z
+    cut = np.abs(dz) < radius
+    section = np.sqrt(radius[cut] ** 2 - dz[cut] ** 2)
+    return (u[:2, :, :, k], None if mean_p is None else mean_p[:, :, k],
+            position[cut, :2], section, z)
+
+
 def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | None:
     """Fluid speed and grains at the frame nearest `time` [s], and below it, where the run
     recorded it, the pressure averaged over the frame interval ending there; None for a dry
@@ -39,13 +56,17 @@ def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | No
             return None
         times = fh["time"][()]
         k = int(np.argmin(np.abs(times - time)))
-        u = fh["frames/fluid_velocity"][k]                 # (2, nx, ny) [m/s]
+        u = fh["frames/fluid_velocity"][k]                 # (D, nx, ny[, nz]) [m/s]
         mean_p = (fh["frames/fluid_pressure_mean"][k] if k > 0 and
                   "frames/fluid_pressure_mean" in fh else None)
         pos = fh["frames/position"][k]
         radius = fh["radius"][()]
         tank = np.asarray(fh.attrs["tank"])
         name = Path(results).stem
+    plane = ""
+    if u.ndim == 4:
+        u, mean_p, pos, radius, z = mid_depth_section(u, mean_p, pos, radius, tank)
+        plane = f", mid-depth plane z = {z * CM:.2f} cm"
     nx, ny = u.shape[1:]
     dx = tank[0] / nx
     x = (np.arange(nx) + 0.5) * dx * CM
@@ -64,7 +85,7 @@ def fluid_snapshot(results: Path, out_dir: Path, time: float = 0.3) -> Path | No
               scale=float(np.percentile(speed, 99.5)) / (step * dx * CM) + 1e-12)
     _discs(ax, pos, radius, facecolors="tab:orange", edgecolors="k", linewidths=0.2)
     fig.colorbar(mesh, ax=ax, label="fluid speed [m/s]", shrink=0.8)
-    ax.set_title(f"{name}: t = {times[k]:.3f} s", fontsize=10)
+    ax.set_title(f"{name}: t = {times[k]:.3f} s{plane}", fontsize=10)
     if mean_p is not None:
         ax = axes[1, 0]
         # Symmetric about zero: suction blue, overpressure red; the extreme 1 % clipped.
