@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -198,6 +199,14 @@ def test_missing_corrupt_or_incomplete_files_are_one_line_errors(tmp_path, capsy
                  times=np.zeros(1), extra={"radius": np.ones(2), "mass": np.ones(2)})
     with pytest.raises(ConfigError, match="'frames/velocity' is missing"):
         analysis.analyse_run(incomplete)
+    # an immersed run written without its config would read as dry: refused (a 3D paper
+    # run was, 2026-12-24)
+    no_config = _lattice_file(tmp_path / "no_config.h5", viscosity=0.1)
+    with h5py.File(no_config, "a") as fh:
+        fh.attrs["config_toml"] = ""
+        fh["frames/fluid_velocity"] = np.zeros((N_FRAMES, 2, 4, 4), np.float32)
+    with pytest.raises(ConfigError, match="without its config_toml"):
+        analysis.analyse_run(no_config)
     assert cli.main(["analyse", str(tmp_path / "nope.h5"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "results file not found" in err

@@ -174,6 +174,10 @@ def read_run_info(fh: h5py.File, path: str | Path) -> RunInfo:
         _dataset(fh, path, name)
     _check_layout(fh, path)
     text = str(fh.attrs.get("config_toml", ""))
+    if not text.strip() and "frames/fluid_velocity" in fh:
+        # without its config an immersed run would read as dry (viscosity 0): refuse
+        raise ConfigError(f"{path}: an immersed run stored without its config_toml: the "
+                          "fluid viscosity is unknown (pass config_text to simulate.run)")
     config = Document.from_text(text, f"{path}: config_toml attribute")
     dim = int(fh.attrs.get("dimension", fh["frames/position"].shape[-1]))
     if "tank" not in fh.attrs:
