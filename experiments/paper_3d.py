@@ -18,6 +18,10 @@ Stages (each writes a CSV in experiments/ and is skipped when `--only` names oth
 - `cost`: the immersed 3D scene on a reduced tank, a few frames at 4 and 6 cells per
   diameter: lattice size, steps, wall time per simulated second, resident memory; the
   paper-scale projection from the measured node-update rate.
+- `regimes`: the most viscous case (0.1 Pa s) over its flowing phase, 3D (reduced tank) and
+  2D, every packing: the RVEs' ST = I / I_v against the paper's viscous regime (ST <= 1),
+  their contact pressure against the threshold that ST = 1 sets, the grains' Stokes number
+  at their measured speeds, the pore pressure under the column (issue 20 item 5).
 - `report`: experiments/paper_3d.md from the CSVs.
 
     nice .venv/bin/python experiments/paper_3d.py [--only pour dry ...] [--seeds 0 1 2]
@@ -57,6 +61,7 @@ from granjax.models.collapse import (  # noqa: E402
 from granjax.models.settling import step_velocities  # noqa: E402
 from granjax.output import io  # noqa: E402
 from granjax.run import simulate  # noqa: E402
+from granjax.run.sweep import toml_text  # noqa: E402
 
 EXPERIMENTS = HERE
 FIGURES = ROOT / "docs" / "figures"
@@ -119,7 +124,9 @@ def collapse_run(data: dict, name: str, out_dir: Path) -> dict:
             wall = float(fh.attrs.get("wall_time_s", math.nan))
     else:
         t0 = time.perf_counter()
-        path = simulate.run(sim, out_dir, progress=False,
+        # the config beside the results: `granjax analyse` reads the fluid from it (a run
+        # stored without it reads as dry)
+        path = simulate.run(sim, out_dir, config_text=toml_text(data), progress=False,
                             make_plots=name.endswith("seed0"),
                             checkpoint_every=settings.checkpoint_every, resume=True)
         wall = time.perf_counter() - t0
@@ -337,6 +344,157 @@ def cost(cases=COST_CASES, steps: int = 10) -> list[dict]:
     return rows
 
 
+# -- regimes: does the viscous case have viscous-regime RVEs? -------------------------------
+
+REGIME_FLUID = "eta_1"                  # 0.1 Pa s = 1 g/(cm s), the paper's most viscous case
+REGIME_TANK = (0.26, 0.14, 0.065)       # [m]: the column's flowing phase in a reduced tank
+REGIME_DURATION = 2.0                   # [s]: the flowing phase, not the creep to rest
+REGIME_FRAMES = 40
+REGIME_MARGIN = 1.5                     # [d]: RVE centres this far from the front/back walls
+MOVING = 0.01                           # [m/s]: a grain "moving" for its Stokes number
+
+
+def regime_threshold_pressure(viscosity: float, density: float, diameter: float) -> float:
+    """[Pa]: the contact pressure below which an RVE's ST = I / I_v = d sqrt(rho_s P) / eta_f
+    is at most 1 (the paper's viscous regime). ST holds no shear rate: P alone decides."""
+    return (viscosity / diameter) ** 2 / density
+
+
+def regime_document(dim: int, seed: int) -> dict:
+    """The most viscous case over its flowing phase: 3D in the reduced tank, 2D as shipped."""
+    if dim == 3:
+        data = load_config(f"paper_3d_{REGIME_FLUID}")
+        data["tank"].update(length=REGIME_TANK[0], height=REGIME_TANK[1])
+        data["column"]["packing_cache"] = str(CONFIGS / "packings")
+    else:
+        data = load_config(f"immersed_{REGIME_FLUID}")
+        data["column"]["packing_cache"] = str(ROOT / "out" / "packings")
+    data["column"]["packing_seed"] = seed
+    data["run"].update(duration=REGIME_DURATION, frames=REGIME_FRAMES)
+    return data
+
+
+def regime_row(path: Path, dim: int, seed: int, margin: float = REGIME_MARGIN) -> dict:
+    """RVE and grain statistics of one run: the paper's ST = I / I_v of the RVEs that pass the
+    filter (3D: centres at least `margin` d from the front and back walls), the contact
+    pressure against the viscous-regime threshold, the grains' own Stokes number at their
+    measured speeds, and the excess pore pressure under the column against the buoyant
+    weight it would carry if the grains were fully fluid-supported."""
+    from granjax.run import analysis
+
+    info, samples, _ = analysis.analyse_run(path, spacing=0.01)
+    keep = np.asarray(samples.selected, bool)
+    if dim == 3:
+        z, depth, d = samples.position[:, 2], info.tank[2], info.diameter
+        keep &= (z >= margin * d) & (z <= depth - margin * d)
+    st = np.asarray(samples.stokes)[keep]
+    pressure = np.asarray(samples.pressure)[keep]
+    p_star = regime_threshold_pressure(info.viscosity, info.particle_density, info.diameter)
+    with io.open_results(path) as fh:
+        speed = np.linalg.norm(fh["frames/velocity"][()], axis=-1)
+        t = fh["time"][()]
+        basal = analysis.basal_pore_pressure(fh)
+        solid = float(fh.attrs.get("solid_fraction", math.nan)) if "solid_fraction" in \
+            fh.attrs else math.nan
+    moving = speed[speed > MOVING]
+    if info.viscosity <= 0:
+        raise ValueError(f"{path}: no fluid viscosity in its config_toml")
+    grain_st = info.particle_density * info.diameter * moving / (18 * info.viscosity)
+    # buoyant weight per floor area of the column at rest: (rho_s - rho_f) g phi H_i
+    phi = solid if math.isfinite(solid) else (0.535 if dim == 3 else 0.76)
+    buoyant = (info.particle_density - info.fluid_density) * 9.81 * phi * info.column_height
+    flowing = (t > 0.05) & (t < 1.0)
+    row = {"dimension": dim, "seed": seed, "rves": int(keep.sum()),
+           "st_p05": float(np.percentile(st, 5)), "st_median": float(np.median(st)),
+           "st_p95": float(np.percentile(st, 95)), "st_min": float(st.min()),
+           "viscous_fraction": float(np.mean(st <= 1.0)),
+           "visco_inertial_fraction": float(np.mean((st > 1.0) & (st <= 100.0))),
+           "inertial_fraction": float(np.mean(st > 100.0)),
+           "p_median": float(np.median(pressure)), "p_p05": float(np.percentile(pressure, 5)),
+           "p_threshold": p_star, "below_threshold": float(np.mean(pressure <= p_star)),
+           "grain_st_median": float(np.median(grain_st)) if grain_st.size else math.nan,
+           "grain_st_p95": float(np.percentile(grain_st, 95)) if grain_st.size else math.nan,
+           "grain_st_below_1": float(np.mean(grain_st < 1)) if grain_st.size else math.nan,
+           "moving_samples": int(moving.size),
+           "basal_excess_pa": float(np.max(basal[flowing])) if basal is not None
+           and flowing.any() else math.nan,
+           "basal_min_pa": float(np.min(basal[flowing])) if basal is not None
+           and flowing.any() else math.nan,
+           "buoyant_weight_pa": buoyant}
+    return row | {"_st": st, "_pressure": pressure, "_t": t, "_basal": basal}
+
+
+def regimes(seeds) -> list[dict]:
+    rows = []
+    for dim in (3, 2):
+        for seed in seeds:
+            data = regime_document(dim, seed)
+            run = collapse_run(data, f"regime_{dim}d_seed{seed}", OUT / f"regimes_{dim}d")
+            path = OUT / f"regimes_{dim}d" / f"regime_{dim}d_seed{seed}.h5"
+            row = regime_row(path, dim, seed)
+            row |= {"grains": run["grains"], "wall_s": run["wall_s"],
+                    "front_cm": 100 * float(run["_front"][-1]),
+                    "tank_cm": 100 * float(data["tank"]["length"])}
+            rows.append(row)
+            print(f"{dim}D seed {seed}: {row['rves']} RVEs, ST median {row['st_median']:.2f} "
+                  f"(5-95 % {row['st_p05']:.2f}-{row['st_p95']:.2f}), ST <= 1: "
+                  f"{100 * row['viscous_fraction']:.2f} %, P median {row['p_median']:.1f} Pa "
+                  f"(threshold {row['p_threshold']:.2f}), grain St median "
+                  f"{row['grain_st_median']:.3f}, basal excess max {row['basal_excess_pa']:.1f}"
+                  f" Pa of {row['buoyant_weight_pa']:.0f}, {row['wall_s']:.0f} s", flush=True)
+    write_rows(EXPERIMENTS / "paper_3d_regimes.csv",
+               [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows])
+    plot_regimes(rows)
+    return rows
+
+
+def plot_regimes(rows: list[dict]) -> None:
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(15, 4.3), constrained_layout=True)
+    colours = {3: "tab:blue", 2: "tab:orange"}
+    bins = np.logspace(-1, 3, 61)
+    for dim in (3, 2):
+        sel = [r for r in rows if r["dimension"] == dim]
+        if not sel:
+            continue
+        name = "3D spheres" if dim == 3 else "2D discs"
+        st = np.concatenate([r["_st"] for r in sel])
+        ax0.hist(np.clip(st, bins[0], bins[-1]), bins=bins, histtype="step", lw=1.5,
+                 color=colours[dim], density=True, label=f"{name}, {st.size} RVE samples")
+        p = np.concatenate([r["_pressure"] for r in sel])
+        ax1.hist(np.clip(p, 1e-2, 1e3), bins=np.logspace(-2, 3, 61), histtype="step",
+                 lw=1.5, color=colours[dim], density=True, label=name)
+        for k, r in enumerate(sel):
+            if r["_basal"] is not None:
+                ax2.plot(r["_t"], r["_basal"] / r["buoyant_weight_pa"], color=colours[dim],
+                         lw=1.1, alpha=0.8, label=name if k == 0 else None)
+    ax0.axvline(1.0, color="k", ls="--", lw=1)
+    ax0.axvline(100.0, color="k", ls=":", lw=1)
+    ax0.text(0.12, ax0.get_ylim()[1] * 0.9, "viscous", fontsize=8)
+    ax0.text(3, ax0.get_ylim()[1] * 0.9, "visco-inertial", fontsize=8)
+    ax0.set_xscale("log")
+    ax0.set_xlabel("ST = I / I_v of an RVE")
+    ax0.set_ylabel("density")
+    ax0.set_title("0.1 Pa s, first 2 s: the RVEs' Stokes ratio", fontsize=9)
+    if rows:
+        ax1.axvline(rows[0]["p_threshold"], color="k", ls="--", lw=1,
+                    label=f"ST = 1: P = {rows[0]['p_threshold']:.2f} Pa")
+    ax1.set_xscale("log")
+    ax1.set_xlabel("contact pressure P of an RVE [Pa]")
+    ax1.set_title("ST = d sqrt(rho_s P) / eta_f: P alone decides", fontsize=9)
+    ax2.axhline(1.0, color="k", ls="--", lw=1, label="weight fully fluid-supported")
+    ax2.set_xlabel("t [s]")
+    ax2.set_ylabel("basal excess pore pressure / buoyant weight")
+    ax2.set_title("pore pressure under the column (frame-interval means)", fontsize=9)
+    for ax in (ax0, ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    path = FIGURES / "paper_3d_regimes.png"
+    io.atomic_savefig(fig, path, dpi=140)
+    plt.close(fig)
+    print(f"wrote {path.relative_to(ROOT)}", flush=True)
+
+
 # -- the results page -----------------------------------------------------------------------
 
 def _spread(values) -> str:
@@ -456,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", default=["pour", "dry", "settling", "report"],
                         choices=["pour", "dry", "settling", "permeability", "cost",
-                                 "report"])
+                                 "regimes", "report"])
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
     args = parser.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -470,6 +628,8 @@ def main(argv: list[str] | None = None) -> int:
         permeability(args.seeds)
     if "cost" in args.only:
         cost()
+    if "regimes" in args.only:
+        regimes(args.seeds)
     if "report" in args.only:
         report()
     return 0
