@@ -72,7 +72,14 @@ from granjax.run import simulate
 
 GRAIN = 4.9e-3                     # d [m], the paper's beads
 CASES = ((0.04, 0.5), (0.04, 1.0), (0.04, 1.73), (0.04, 3.0), (0.08, 0.5), (0.12, 0.5),
-         (0.12, 1.0), (0.12, 1.73))
+         (0.12, 1.0), (0.12, 1.73), (0.12, 3.0))
+
+
+def tank_length(length: float, a: float) -> float:
+    """[m]: room for the longest runout measured here ((L_f - L_i)/L_i = 4.2 at a = 1.73
+    and L_i / d = 24.5, so about 2.5 a) with a margin; the DEM's tank has been 1 m, which
+    the a = 3 column at L_i = 12 cm would reach (L_f ~ 1 m)."""
+    return max(0.3, 6 * length, length * (2 + 3.5 * a))
 SEEDS = (0, 1, 2)
 CELLS = (10, 20, 30)
 ROLLING = 0.1
@@ -112,7 +119,7 @@ def run_dem(out_dir: Path, rows: list[dict] | None = None) -> list[dict]:
             if (100 * length, a, seed) in done:
                 continue
             doc = scene_document(a, ROLLING, 10.0, out_dir, False, length=length, seed=seed,
-                                 frames=60)
+                                 frames=60, tank_length=max(1.0, tank_length(length, a)))
             sim, _ = collapse.build(doc)
             t0 = time.perf_counter()
             path = simulate.run(sim, out_dir, progress=False, make_plots=False)
@@ -162,7 +169,7 @@ def fields_law() -> TransientLaw:
 def run_continuum(case: dict, cells: int, floor_friction: float) -> dict:
     length, a = case["length"], case["a"]
     material = Material(solid_fraction=0.8, floor_friction=floor_friction)
-    tank = max(0.3, 6 * length)
+    tank = tank_length(length, a)
     setup = collapse_setup(max_length=length, max_height=a * length, tank_length=tank,
                            duration=0.8, cells_across=cells, frames=20, material=material,
                            profile_points=int(round(tank / 2.5e-4)))

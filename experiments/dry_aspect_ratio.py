@@ -49,9 +49,8 @@ RUN_TIME = {"rolling resistance": 10.0, "free rolling": 6.0}  # in tau_c
 
 def scene_document(a: float, rolling: float, run_time: float, out_dir: Path,
                    quick: bool, *, length: float = COLUMN_LENGTH, seed: int = 0,
-                   frames: int = 12) -> Document:
+                   frames: int = 12, tank_length: float = 1.0) -> Document:
     height = a * length
-    tank_length = 1.0
     tank_height = max(0.2, 1.25 * height)
     tau_c = math.sqrt(height / 9.81)
     data = {

@@ -352,3 +352,31 @@ def test_deposit_front_converges_with_the_grid_and_the_farthest_point_does_not()
         points.append((float(obs.runout[0]) - length) / length)
     assert abs(fronts[1] / fronts[0] - 1) < 0.06, fronts
     assert points[1] / points[0] - 1 > 0.06, points
+
+
+@pytest.mark.slow
+def test_dry_collapse_within_15_percent_of_the_size_converged_dem_ensembles():
+    """Issue 21's dry check: the continuum (mu_T(G_T) fitted to the collapse DEM's own
+    coarse-grained fields, experiments/continuum_closure_fields.json; the floor at the DEM's
+    measured basal friction, |F_t| / F_n averaged over every case of
+    experiments/continuum_dem_ensemble_dem.csv) against granjax's 2D DEM ensembles (three
+    pours each, shipped in that CSV) at L_i / d = 24.5, where the DEM's runout no longer
+    depends on L_i / d, for a = 0.5, 1, 1.73 and 3: the deposit front (h >= d/2, what a grain
+    deposit's runout is) and H_f within 15 % of the ensemble means at 20 cells across L_i.
+    Measured (2026-12-24, floor 0.223):
+    runout +1, -6, -3, -13 %, H_f +2, +1, -3, -2 % at a = 0.5, 1, 1.73, 3."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import continuum_dem_ensemble as ensemble
+
+    cases = ensemble.ensembles(ensemble.read_dem())
+    floor = ensemble.floor_frictions(cases)["magnitude"]
+    converged = [c for c in cases if c["length"] == 0.12]
+    assert [c["a_target"] for c in converged] == [0.5, 1.0, 1.73, 3.0]
+    errors = []
+    for case in converged:
+        row = ensemble.run_continuum(case, 30, floor)
+        errors.append((row["runout_half_grain"] / case["runout"] - 1,
+                       row["height"] / case["height"] - 1))
+    print("(runout, H_f) errors against the DEM means:", errors)
+    assert all(abs(r) < 0.15 and abs(h) < 0.15 for r, h in errors), errors
