@@ -12,9 +12,7 @@ collision granjax's scenes run), this measures, alternating the programs, median
   place (it reads its neighbours), so XLA copies its output into the carry every step
   (one extra read and write of the state) unless two steps ping-pong between two buffers
   in one loop body. "native, scan_steps" is the same kernel through
-  `granjax.run.scan.scan_steps` as it stands (no unroll), copy included; "native, cached
-  stores" the same kernel with its non-temporal output stores turned off
-  (GRANJAX_NATIVE_CACHE_BYTES, csrc/lattice_step.cc), alternating with it;
+  `granjax.run.scan.scan_steps` as it stands (no unroll), copy included;
 - bound: a STREAM-like scale (y = a x in a jitted `fori_loop`, buffers reused as the
   solver's) over an array the size of the populations, read + write counted: the bandwidth
   of the memory level the lattice lives in; bound = bandwidth / (2 Q sizeof(float)) MLUPS
@@ -111,22 +109,6 @@ def lattice_programs(name: str, shape, steps: int, backend: str):
     return go_forward, go_plain, go_gradient
 
 
-def with_cached_stores(fn):
-    """fn with the kernel's non-temporal output stores turned off (GRANJAX_NATIVE_CACHE_BYTES
-    above any state): the same binary's plain stores, for the side-by-side column."""
-    def go():
-        saved = os.environ.get("GRANJAX_NATIVE_CACHE_BYTES")
-        os.environ["GRANJAX_NATIVE_CACHE_BYTES"] = str(1 << 62)
-        try:
-            fn()
-        finally:
-            if saved is None:
-                os.environ.pop("GRANJAX_NATIVE_CACHE_BYTES")
-            else:
-                os.environ["GRANJAX_NATIVE_CACHE_BYTES"] = saved
-    return go
-
-
 def medians(programs: dict, repeats: int) -> dict:
     """Median wall time [s] of each program, the programs alternating, after a warm-up."""
     for fn in programs.values():
@@ -157,9 +139,9 @@ def main(argv: list[str] | None = None) -> None:
           f"{os.cpu_count()} cores, jax {jax.__version__}, float32, TRT + body force, "
           f"medians of {args.repeats}")
     print("| lattice | grid | steps | BW [GB/s] | bound [MLUPS] | xla [MLUPS] | native "
-          "[MLUPS] | native, cached stores [MLUPS] | native, scan_steps [MLUPS] | "
-          "native / bound | native / xla | grad/fwd xla | grad/fwd native |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "[MLUPS] | native, scan_steps [MLUPS] | native / bound | native / xla | "
+          "grad/fwd xla | grad/fwd native |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, shape in cases.items():
         lattice = get_lattice(name)
         cells = int(np.prod(shape))
@@ -169,7 +151,7 @@ def main(argv: list[str] | None = None) -> None:
         xla_fwd, _, xla_grad = lattice_programs(name, shape, steps, "xla")
         nat_fwd, nat_plain, nat_grad = lattice_programs(name, shape, steps, "native")
         programs = {"bound": bound_run, "xla": xla_fwd, "native": nat_fwd,
-                    "native_cached": with_cached_stores(nat_fwd), "native_plain": nat_plain}
+                    "native_plain": nat_plain}
         if grad_shape != shape:
             programs["xla_grad_fwd"], _, xla_grad = lattice_programs(name, grad_shape, steps,
                                                                      "xla")
@@ -183,9 +165,8 @@ def main(argv: list[str] | None = None) -> None:
         bound = bw / (2 * lattice.q * 4) / 1e6
         xla, ours = cells * steps / t["xla"] / 1e6, cells * steps / t["native"] / 1e6
         plain = cells * steps / t["native_plain"] / 1e6
-        cached = cells * steps / t["native_cached"] / 1e6
         print(f"| {name} | {'x'.join(map(str, shape))} | {steps} | {bw / 1e9:.1f} | "
-              f"{bound:.0f} | {xla:.1f} | {ours:.1f} | {cached:.1f} | {plain:.1f} | "
+              f"{bound:.0f} | {xla:.1f} | {ours:.1f} | {plain:.1f} | "
               f"{100 * ours / bound:.0f} % | "
               f"{ours / xla:.1f}x | {t['xla_grad'] / xla_base:.2f} | "
               f"{t['native_grad'] / native_base:.2f} |", flush=True)

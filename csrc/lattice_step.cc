@@ -7,10 +7,6 @@
  * are gathered into a buffer that stays in L1, the walls applied there, then the node loop
  * runs as vectorisable plane arithmetic and writes the output row once. One read of the
  * state, one write of the next: the double buffering is XLA's (input and output buffers).
- * When the state is larger than the last-level cache, the output rows are written with
- * non-temporal stores (stream_row): a plain store first reads the destination's line in
- * (read for ownership), a third of the traffic of an update, and the next step reads the
- * state back from memory anyway.
  *
  * Operands, with B leading batch members (vmap, broadcast_all) on every one:
  *   f (Q, *grid), tau (), magic (), smagorinsky (), wall_velocity (D), body_force (D),
@@ -23,53 +19,13 @@
  * With les, tau is tau0 and each node relaxes with Smagorinsky's tau_eff (collision.h).
  */
 #include <cstdint>
-#include <cstdlib>
-#include <cstring>
-#include <unistd.h>
 #include <vector>
-#if defined(__AVX__)
-#include <immintrin.h>
-#endif
 
 #include "collision.h"
 #include "dispatch.h"
 #include "stream.h"
 
 namespace granjax {
-
-/* The state size [bytes] above which output rows are streamed: the last-level cache
- * (glibc's sysconf; 8 MiB, this project's machines, if unknown), or GRANJAX_NATIVE_CACHE_BYTES
- * where set (read at every call: the tests force both paths on small grids). */
-inline int64_t streaming_threshold() {
-    static const int64_t cache = [] {
-        const long l3 = sysconf(_SC_LEVEL3_CACHE_SIZE);
-        return l3 > 0 ? int64_t(l3) : int64_t(8) << 20;
-    }();
-    const char *forced = std::getenv("GRANJAX_NATIVE_CACHE_BYTES");
-    return forced ? int64_t(std::strtoll(forced, nullptr, 10)) : cache;
-}
-
-/* dst[0:len] = src[0:len] past the caches where the CPU has AVX (aligned vector
- * non-temporal stores between a scalar head and tail), else a plain copy. */
-template <class T>
-inline void stream_row(T *__restrict dst, const T *__restrict src, int64_t len) {
-#if defined(__AVX__)
-    constexpr int64_t W = 32 / sizeof(T);
-    int64_t z = 0;
-    for (; z < len && (reinterpret_cast<uintptr_t>(dst + z) & 31); ++z) dst[z] = src[z];
-    for (; z + W <= len; z += W) {
-        if constexpr (sizeof(T) == 4)
-            _mm256_stream_ps(reinterpret_cast<float *>(dst + z),
-                             _mm256_loadu_ps(reinterpret_cast<const float *>(src + z)));
-        else
-            _mm256_stream_pd(reinterpret_cast<double *>(dst + z),
-                             _mm256_loadu_pd(reinterpret_cast<const double *>(src + z)));
-    }
-    for (; z < len; ++z) dst[z] = src[z];
-#else
-    std::memcpy(dst, src, len * sizeof(T));
-#endif
-}
 
 template <class L, class T, bool TRT, bool FIELD, bool SOLID, bool LES>
 void lattice_step(const Grid &grid, int64_t nb, const T *f, const T *tau, const T *magic,
@@ -80,11 +36,9 @@ void lattice_step(const Grid &grid, int64_t nb, const T *f, const T *tau, const 
     const int64_t N = grid.nodes, len = grid.len;
     const std::vector<uint8_t> row_solid =
         walls ? solid_rows(grid, nb, wall) : std::vector<uint8_t>();
-    /* input and output together beyond the cache: stream the output rows */
-    const bool streaming = 2 * nb * Q * N * int64_t(sizeof(T)) > streaming_threshold();
 #pragma omp parallel
     {
-        std::vector<T> buffer(Q * len), staged(streaming ? Q * len : 0);
+        std::vector<T> buffer(Q * len);
         T *h[Q];
         for (int i = 0; i < Q; ++i) h[i] = buffer.data() + i * len;
 #pragma omp for schedule(static)
@@ -99,9 +53,6 @@ void lattice_step(const Grid &grid, int64_t nb, const T *f, const T *tau, const 
             const T *gm = SOLID ? gamma + b * N + base : nullptr;
             const T *usr = SOLID ? us + b * D * N + base : nullptr;
             T *o = out + b * Q * N + base;
-            /* the row's output: straight into the state, or staged to be streamed */
-            T *dst = streaming ? staged.data() : o;
-            const int64_t stride = streaming ? len : N;
             const T *hr = buffer.data();
 #pragma GCC ivdep
             for (int64_t z = 0; z < len; ++z) {
@@ -121,17 +72,12 @@ void lattice_step(const Grid &grid, int64_t nb, const T *f, const T *tau, const 
                 Node<L, T> n;
                 node_coefficients<L, T, TRT, SOLID, LES>(hn, F, g, u_solid, tb, mb, sb, n);
                 _Pragma("GCC unroll 64")
-                for (int i = 0; i < Q; ++i) dst[i * stride + z] = expand<L, T>(hn, n, i);
+                for (int i = 0; i < Q; ++i) o[i * N + z] = expand<L, T>(hn, n, i);
             }
-            if (streaming)
-                for (int i = 0; i < Q; ++i) stream_row(o + i * N, dst + i * len, len);
             if (moment_rows)
                 row_moments<L, T>(h, len, moment_rows, N,
                                   moments + b * moment_rows * N + base);
         }
-#if defined(__AVX__)
-        if (streaming) _mm_sfence();  /* the streamed rows visible before the call returns */
-#endif
     }
 }
 

@@ -93,8 +93,8 @@ def test_compiled_velocity_sets_are_granjax_lattices():
         assert np.allclose(w, lattice.w, rtol=1e-15, atol=0)
 
 
-def run_both(name, kind, walls, dtype, steps, field_force, les=False, shape=None):
-    lattice, shape = GRIDS[name][0], shape or GRIDS[name][1]
+def run_both(name, kind, walls, dtype, steps, field_force, les=False):
+    lattice, shape = GRIDS[name]
     solid, moving = wall_masks(shape, walls)
     d = lattice.d
     rng = np.random.default_rng(1)
@@ -133,22 +133,6 @@ def test_native_step_equals_xla_float32(name):
     out, ref = run_both(name, "trt", "moving_lid", "float32", 10, field_force=True)
     assert out.dtype == jnp.float32
     assert relative(out, ref) < 3e-6
-
-
-@pytest.mark.parametrize("name, shape", (("D2Q9", (14, 11)), ("D2Q9", (9, 37)),
-                                         ("D3Q19", (7, 6, 5)), ("D3Q19", (4, 5, 37))))
-@pytest.mark.parametrize("dtype", ("float32", "float64"))
-def test_streamed_output_rows_equal_cached_stores_bitwise(monkeypatch, name, shape, dtype):
-    """Above the last-level cache the kernel writes its output rows with non-temporal
-    stores (a scalar head to the 32-byte boundary, vector body, scalar tail); forced on
-    these small grids (rows of 5, 11 and 37 nodes: every head and tail length) the step
-    must give the same bits as the cached stores, TRT with a moving lid and a force field."""
-    monkeypatch.setenv("GRANJAX_NATIVE_CACHE_BYTES", str(1 << 62))
-    cached, ref = run_both(name, "trt", "moving_lid", dtype, 4, True, shape=shape)
-    monkeypatch.setenv("GRANJAX_NATIVE_CACHE_BYTES", "0")
-    streamed, _ = run_both(name, "trt", "moving_lid", dtype, 4, True, shape=shape)
-    assert np.array_equal(np.asarray(streamed), np.asarray(cached))
-    assert relative(streamed, ref) < (1e-12 if dtype == "float64" else 3e-6)
 
 
 def blend_steps(name, kind, walls, dtype="float64", les=False, moments=False):
