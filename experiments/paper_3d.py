@@ -78,7 +78,12 @@ def write_rows(path: Path, rows: list[dict]) -> None:
 
 # The text columns of this study's CSVs (every other column is a number).
 TEXT_COLUMNS = ("name", "file", "case", "tag", "collision", "box", "fluid", "backend", "grid",
-                "coupling", "note", "window")
+                "coupling", "note", "window", "guo_shift")
+
+
+def public(rows: list[dict]) -> list[dict]:
+    """The rows without their "_"-prefixed entries (arrays kept for the figures)."""
+    return [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -180,8 +185,7 @@ def dry(seeds) -> list[dict]:
             print(f"{dim}D seed {seed}: (L_f - L_i)/L_i = {row['runout']:.3f}, H_f/L_i = "
                   f"{row['height']:.3f}, {row['grains']} grains, {row['wall_s']:.0f} s, "
                   f"moving {100 * row['moving_fraction']:.1f} %", flush=True)
-    write_rows(EXPERIMENTS / "paper_3d_dry.csv",
-               [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs])
+    write_rows(EXPERIMENTS / "paper_3d_dry.csv", public(runs))
     plot_dry(runs)
     return runs
 
@@ -442,8 +446,7 @@ def regimes(seeds) -> list[dict]:
                   f"(threshold {row['p_threshold']:.2f}), grain St median "
                   f"{row['grain_st_median']:.3f}, basal excess max {row['basal_excess_pa']:.1f}"
                   f" Pa of {row['buoyant_weight_pa']:.0f}, {row['wall_s']:.0f} s", flush=True)
-    write_rows(EXPERIMENTS / "paper_3d_regimes.csv",
-               [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows])
+    write_rows(EXPERIMENTS / "paper_3d_regimes.csv", public(rows))
     plot_regimes(rows)
     return rows
 
@@ -457,33 +460,40 @@ def plot_regimes(rows: list[dict]) -> None:
         if not sel:
             continue
         name = "3D spheres" if dim == 3 else "2D discs"
+        # fractions per bin (log bins: a density would inflate the narrow low bins); values
+        # beyond the axes are counted in the end bins
         st = np.concatenate([r["_st"] for r in sel])
         ax0.hist(np.clip(st, bins[0], bins[-1]), bins=bins, histtype="step", lw=1.5,
-                 color=colours[dim], density=True, label=f"{name}, {st.size} RVE samples")
+                 color=colours[dim], weights=np.full(st.size, 100.0 / st.size),
+                 label=f"{name}, {st.size} RVE samples")
         p = np.concatenate([r["_pressure"] for r in sel])
         ax1.hist(np.clip(p, 1e-2, 1e3), bins=np.logspace(-2, 3, 61), histtype="step",
-                 lw=1.5, color=colours[dim], density=True, label=name)
+                 lw=1.5, color=colours[dim], weights=np.full(p.size, 100.0 / p.size),
+                 label=name)
         for k, r in enumerate(sel):
             if r["_basal"] is not None:
                 ax2.plot(r["_t"], r["_basal"] / r["buoyant_weight_pa"], color=colours[dim],
                          lw=1.1, alpha=0.8, label=name if k == 0 else None)
     ax0.axvline(1.0, color="k", ls="--", lw=1)
     ax0.axvline(100.0, color="k", ls=":", lw=1)
-    ax0.text(0.12, ax0.get_ylim()[1] * 0.9, "viscous", fontsize=8)
-    ax0.text(3, ax0.get_ylim()[1] * 0.9, "visco-inertial", fontsize=8)
     ax0.set_xscale("log")
-    ax0.set_xlabel("ST = I / I_v of an RVE")
-    ax0.set_ylabel("density")
+    top = ax0.get_ylim()[1]
+    ax0.text(0.12, 0.55 * top, "viscous\nST <= 1", fontsize=8)
+    ax0.text(12, 0.55 * top, "visco-inertial", fontsize=8)
+    ax0.set_xlabel("ST = I / I_v of an RVE (end bins: beyond the axis)")
+    ax0.set_ylabel("% of RVE samples per bin")
     ax0.set_title("0.1 Pa s, first 2 s: the RVEs' Stokes ratio", fontsize=9)
     if rows:
         ax1.axvline(rows[0]["p_threshold"], color="k", ls="--", lw=1,
                     label=f"ST = 1: P = {rows[0]['p_threshold']:.2f} Pa")
     ax1.set_xscale("log")
-    ax1.set_xlabel("contact pressure P of an RVE [Pa]")
+    ax1.set_xlabel("contact pressure P of an RVE [Pa] (end bins: beyond the axis)")
+    ax1.set_ylabel("% of RVE samples per bin")
     ax1.set_title("ST = d sqrt(rho_s P) / eta_f: P alone decides", fontsize=9)
     ax2.axhline(1.0, color="k", ls="--", lw=1, label="weight fully fluid-supported")
     ax2.set_xlabel("t [s]")
     ax2.set_ylabel("basal excess pore pressure / buoyant weight")
+    ax2.set_ylim(-0.1, 1.1)
     ax2.set_title("pore pressure under the column (frame-interval means)", fontsize=9)
     for ax in (ax0, ax1, ax2):
         ax.grid(alpha=0.3)
@@ -583,6 +593,27 @@ def report() -> Path:
              for r in perm],
             ["{:.0f}", "{:g}", "{}", "{}", "{:.4f}", "{}", "{:g}", "{}", "{:.3f}", "{:.3e}",
              "{:.3e}", "{:.3e}", "{:.2f}", "{:.0f}", "{:.0f}"])
+    shifted = read_rows(EXPERIMENTS / "paper_3d_permeability_fluid_share.csv")
+    if shifted:
+        lines += ["The same window with the measurement corrected (24 Dec; `--guo-shift "
+                  "fluid_share`, xla, radius ratio 1; rows in "
+                  "`experiments/paper_3d_permeability_fluid_share.csv`, made by "
+                  "experiments/paper_3d_permeability.py, not by this script): the solid "
+                  "collision bounces off the velocity of the force each node receives, so "
+                  "the held grains' covered nodes carry none of the spurious g / 2 per step "
+                  "the rows above count (experiments/psm_guo_shift.md). Old beside new: "
+                  "12.36 -> 9.73, 11.53 -> 8.85, 5.67 -> 5.53, 1.95 -> 1.78 (4 cells per d), "
+                  "7.21 -> 5.21, 2.99 -> 2.87, 1.35 -> 1.23 (BGK) (6).", ""]
+        lines += table(
+            ["seed", "cells / d", "window", "fluid", "tau", "collision", "Guo shift", "grid",
+             "porosity", "k / d^2", "Kozeny-Carman", "Ergun", "k / k_KC", "steps",
+             "wall [s]"],
+            [(r["seed"], r["cells_per_d"], r["window"], r["fluid"], r["tau"],
+              r["collision"], str(r["guo_shift"]).replace("_", " "), r["box"],
+              r["porosity"], r["k_over_d2"], r["kozeny_carman"], r["ergun"],
+              r["k_over_kc"], r["steps"], r["wall_s"]) for r in shifted],
+            ["{:.0f}", "{:g}", "{}", "{}", "{:.4f}", "{}", "{}", "{}", "{:.3f}", "{:.3e}",
+             "{:.3e}", "{:.3e}", "{:.2f}", "{:.0f}", "{:.0f}"])
     cost_rows = read_rows(EXPERIMENTS / "paper_3d_cost.csv")
     if cost_rows:
         lines += ["## Cost of the immersed 3D scene (`--only cost`)", "",
@@ -601,6 +632,55 @@ def report() -> Path:
               r.get("note", "")) for r in cost_rows],
             ["{}", "{:g}", "{}", "{}", "{:.0f}", "{:.3g}", "{}", "{:.3f}", "{:.2f}", "{:.0f}",
              "{:.0f}", "{:.0f}", "{:.1f}", "{}"])
+    regime_rows = read_rows(EXPERIMENTS / "paper_3d_regimes.csv")
+    if regime_rows:
+        lines += ["## Regimes of the most viscous case (`--only regimes`)", "",
+                  f"0.1 Pa s (1 g/(cm s)), the first {REGIME_DURATION:g} s (the flowing "
+                  f"phase), {REGIME_FRAMES} frames, every packing. 3D: "
+                  f"`configs/paper_3d_{REGIME_FLUID}.toml` in a reduced "
+                  f"{REGIME_TANK[0] * 100:g} x {REGIME_TANK[1] * 100:g} cm tank (4 cells per "
+                  "d, TRT); 2D: `configs/immersed_eta_1.toml` as shipped. RVEs: the paper's "
+                  "1 cm grid, those passing the filter of `granjax analyse`; in 3D only "
+                  f"centres at least {REGIME_MARGIN:g} d from the front and back walls. ST = "
+                  "I / I_v = d sqrt(rho_s P) / eta_f holds no shear rate, so an RVE is in "
+                  "the paper's viscous regime (ST <= 1) exactly when its contact pressure P "
+                  "is below (eta_f / d)^2 / rho_s (the threshold column). The grains' own "
+                  "Stokes number rho_s d |v| / (18 eta_f) is over every grain faster than "
+                  f"{100 * MOVING:g} cm/s in every frame. Basal pore pressure: the excess "
+                  "pressure (frame-interval means) on the two node rows above the floor "
+                  "under the back half of the column, 0.05-1 s, against the buoyant weight "
+                  "per area (rho_s - rho_f) g phi H_i that a fully fluid-supported column "
+                  "would put there. Figure: `docs/figures/paper_3d_regimes.png`.", ""]
+        by_dimension = [(dim, [r for r in regime_rows if r["dimension"] == dim])
+                        for dim in (3, 2)]
+        lines += table(
+            ["scene", "RVE samples", "ST median", "ST 5-95 %", "ST <= 1",
+             "1 < ST <= 100", "P median [Pa]", "P for ST = 1 [Pa]", "P below it",
+             "grain St median", "grain St 95 %", "basal excess max [Pa]",
+             "buoyant weight [Pa]"],
+            [(dim, sum(r["rves"] for r in sel), _spread([r["st_median"] for r in sel]),
+              f"{np.mean([r['st_p05'] for r in sel]):.2f}-"
+              f"{np.mean([r['st_p95'] for r in sel]):.2f}",
+              _spread([100 * r["viscous_fraction"] for r in sel]),
+              _spread([100 * r["visco_inertial_fraction"] for r in sel]),
+              _spread([r["p_median"] for r in sel]), sel[0]["p_threshold"],
+              _spread([100 * r["below_threshold"] for r in sel]),
+              _spread([r["grain_st_median"] for r in sel]),
+              _spread([r["grain_st_p95"] for r in sel]),
+              _spread([r["basal_excess_pa"] for r in sel]), sel[0]["buoyant_weight_pa"])
+             for dim, sel in by_dimension if sel],
+            ["{}D", "{:.0f}", "{}", "{}", "{} %", "{} %", "{}", "{:.3f}", "{} %", "{}",
+             "{}", "{}", "{:.0f}"])
+        lines += table(
+            ["scene", "seed", "grains", "RVE samples", "ST median", "ST <= 1",
+             "P median [Pa]", "grain St median", "basal excess max [Pa]",
+             "basal min [Pa]", "front at 2 s [cm]", "tank [cm]", "wall [s]"],
+            [(r["dimension"], r["seed"], r["grains"], r["rves"], r["st_median"],
+              100 * r["viscous_fraction"], r["p_median"], r["grain_st_median"],
+              r["basal_excess_pa"], r["basal_min_pa"], r["front_cm"], r["tank_cm"],
+              r["wall_s"]) for r in regime_rows],
+            ["{:.0f}D", "{:.0f}", "{:.0f}", "{:.0f}", "{:.2f}", "{:.2f} %", "{:.1f}",
+             "{:.3f}", "{:.1f}", "{:.1f}", "{:.1f}", "{:.0f}", "{:.0f}"])
     path = EXPERIMENTS / "paper_3d.md"
     notes = EXPERIMENTS / "paper_3d_notes.md"
     if notes.exists():
