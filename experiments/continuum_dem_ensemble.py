@@ -73,6 +73,11 @@ from granjax.run import simulate
 GRAIN = 4.9e-3                     # d [m], the paper's beads
 CASES = ((0.04, 0.5), (0.04, 1.0), (0.04, 1.73), (0.04, 3.0), (0.08, 0.5), (0.12, 0.5),
          (0.12, 1.0), (0.12, 1.73), (0.12, 3.0))
+SEEDS = (0, 1, 2)
+CELLS = (10, 20, 30)
+ROLLING = 0.1
+DEM_CSV = HERE / "continuum_dem_ensemble_dem.csv"
+CONTINUUM_CSV = HERE / "continuum_dem_ensemble.csv"
 
 
 def tank_length(length: float, a: float) -> float:
@@ -80,11 +85,6 @@ def tank_length(length: float, a: float) -> float:
     and L_i / d = 24.5, so about 2.5 a) with a margin; the DEM's tank has been 1 m, which
     the a = 3 column at L_i = 12 cm would reach (L_f ~ 1 m)."""
     return max(0.3, 6 * length, length * (2 + 3.5 * a))
-SEEDS = (0, 1, 2)
-CELLS = (10, 20, 30)
-ROLLING = 0.1
-DEM_CSV = HERE / "continuum_dem_ensemble_dem.csv"
-CONTINUUM_CSV = HERE / "continuum_dem_ensemble.csv"
 
 
 def basal_friction(path: Path, moving_speed: float = 0.01) -> tuple[float, float]:

@@ -60,6 +60,7 @@ from granjax.models.collapse import (  # noqa: E402
 )
 from granjax.models.settling import step_velocities  # noqa: E402
 from granjax.output import io  # noqa: E402
+from granjax.rheology import ST_INERTIAL_MIN, ST_VISCOUS_MAX  # noqa: E402
 from granjax.run import simulate  # noqa: E402
 from granjax.run.sweep import toml_text  # noqa: E402
 
@@ -387,6 +388,8 @@ def regime_row(path: Path, dim: int, seed: int, margin: float = REGIME_MARGIN) -
     from granjax.run import analysis
 
     info, samples, _ = analysis.analyse_run(path, spacing=0.01)
+    if info.viscosity <= 0:
+        raise ValueError(f"{path}: no fluid viscosity in its config_toml")
     keep = np.asarray(samples.selected, bool)
     if dim == 3:
         z, depth, d = samples.position[:, 2], info.tank[2], info.diameter
@@ -398,22 +401,19 @@ def regime_row(path: Path, dim: int, seed: int, margin: float = REGIME_MARGIN) -
         speed = np.linalg.norm(fh["frames/velocity"][()], axis=-1)
         t = fh["time"][()]
         basal = analysis.basal_pore_pressure(fh)
-        solid = float(fh.attrs.get("solid_fraction", math.nan)) if "solid_fraction" in \
-            fh.attrs else math.nan
+        phi = float(fh.attrs["solid_fraction"])      # the poured column's, at rest
     moving = speed[speed > MOVING]
-    if info.viscosity <= 0:
-        raise ValueError(f"{path}: no fluid viscosity in its config_toml")
     grain_st = info.particle_density * info.diameter * moving / (18 * info.viscosity)
     # buoyant weight per floor area of the column at rest: (rho_s - rho_f) g phi H_i
-    phi = solid if math.isfinite(solid) else (0.535 if dim == 3 else 0.76)
     buoyant = (info.particle_density - info.fluid_density) * 9.81 * phi * info.column_height
     flowing = (t > 0.05) & (t < 1.0)
     row = {"dimension": dim, "seed": seed, "rves": int(keep.sum()),
            "st_p05": float(np.percentile(st, 5)), "st_median": float(np.median(st)),
            "st_p95": float(np.percentile(st, 95)), "st_min": float(st.min()),
-           "viscous_fraction": float(np.mean(st <= 1.0)),
-           "visco_inertial_fraction": float(np.mean((st > 1.0) & (st <= 100.0))),
-           "inertial_fraction": float(np.mean(st > 100.0)),
+           "viscous_fraction": float(np.mean(st <= ST_VISCOUS_MAX)),
+           "visco_inertial_fraction": float(np.mean((st > ST_VISCOUS_MAX)
+                                                    & (st <= ST_INERTIAL_MIN))),
+           "inertial_fraction": float(np.mean(st > ST_INERTIAL_MIN)),
            "p_median": float(np.median(pressure)), "p_p05": float(np.percentile(pressure, 5)),
            "p_threshold": p_star, "below_threshold": float(np.mean(pressure <= p_star)),
            "grain_st_median": float(np.median(grain_st)) if grain_st.size else math.nan,
@@ -474,8 +474,8 @@ def plot_regimes(rows: list[dict]) -> None:
             if r["_basal"] is not None:
                 ax2.plot(r["_t"], r["_basal"] / r["buoyant_weight_pa"], color=colours[dim],
                          lw=1.1, alpha=0.8, label=name if k == 0 else None)
-    ax0.axvline(1.0, color="k", ls="--", lw=1)
-    ax0.axvline(100.0, color="k", ls=":", lw=1)
+    ax0.axvline(ST_VISCOUS_MAX, color="k", ls="--", lw=1)
+    ax0.axvline(ST_INERTIAL_MIN, color="k", ls=":", lw=1)
     ax0.set_xscale("log")
     top = ax0.get_ylim()[1]
     ax0.text(0.12, 0.55 * top, "viscous\nST <= 1", fontsize=8)
@@ -514,6 +514,19 @@ def _spread(values) -> str:
         return "-"
     sd = float(np.std(v, ddof=1)) if v.size > 1 else math.nan
     return f"{v.mean():.3f} +- {sd:.3f} ({v.min():.3f}-{v.max():.3f}, n = {v.size})"
+
+
+def permeability_table(rows: list[dict], variant: str, value) -> list[str]:
+    """The bulk-window permeability rows as a table; `variant` names the column that tells
+    the runs apart (`value(row)` its text) besides the collision."""
+    return table(
+        ["seed", "cells / d", "window", "fluid", "tau", "collision", variant, "grid",
+         "porosity", "k / d^2", "Kozeny-Carman", "Ergun", "k / k_KC", "steps", "wall [s]"],
+        [(r["seed"], r["cells_per_d"], r["window"], r["fluid"], r["tau"], r["collision"],
+          value(r), r["box"], r["porosity"], r["k_over_d2"], r["kozeny_carman"], r["ergun"],
+          r["k_over_kc"], r["steps"], r["wall_s"]) for r in rows],
+        ["{:.0f}", "{:g}", "{}", "{}", "{:.4f}", "{}", "{}", "{}", "{:.3f}", "{:.3e}",
+         "{:.3e}", "{:.3e}", "{:.2f}", "{:.0f}", "{:.0f}"])
 
 
 def report() -> Path:
@@ -583,16 +596,7 @@ def report() -> Path:
                   "Kozeny-Carman (Carman 1937: 180) and Ergun (1952: 150) at the window's "
                   "own porosity; `short` is the 7 d window (the seam check); r_h / r scales the "
                   "footprints only.", ""]
-        lines += table(
-            ["seed", "cells / d", "window", "fluid", "tau", "collision", "r_h / r", "grid",
-             "porosity", "k / d^2", "Kozeny-Carman", "Ergun", "k / k_KC", "steps",
-             "wall [s]"],
-            [(r["seed"], r["cells_per_d"], r["window"], r["fluid"], r["tau"],
-              r["collision"], r["radius_ratio"], r["box"], r["porosity"], r["k_over_d2"],
-              r["kozeny_carman"], r["ergun"], r["k_over_kc"], r["steps"], r["wall_s"])
-             for r in perm],
-            ["{:.0f}", "{:g}", "{}", "{}", "{:.4f}", "{}", "{:g}", "{}", "{:.3f}", "{:.3e}",
-             "{:.3e}", "{:.3e}", "{:.2f}", "{:.0f}", "{:.0f}"])
+        lines += permeability_table(perm, "r_h / r", lambda r: f"{r['radius_ratio']:g}")
     shifted = read_rows(EXPERIMENTS / "paper_3d_permeability_fluid_share.csv")
     if shifted:
         lines += ["The same window with the measurement corrected (24 Dec; `--guo-shift "
@@ -604,16 +608,8 @@ def report() -> Path:
                   "the rows above count (experiments/psm_guo_shift.md). Old beside new: "
                   "12.36 -> 9.73, 11.53 -> 8.85, 5.67 -> 5.53, 1.95 -> 1.78 (4 cells per d), "
                   "7.21 -> 5.21, 2.99 -> 2.87, 1.35 -> 1.23 (BGK) (6).", ""]
-        lines += table(
-            ["seed", "cells / d", "window", "fluid", "tau", "collision", "Guo shift", "grid",
-             "porosity", "k / d^2", "Kozeny-Carman", "Ergun", "k / k_KC", "steps",
-             "wall [s]"],
-            [(r["seed"], r["cells_per_d"], r["window"], r["fluid"], r["tau"],
-              r["collision"], str(r["guo_shift"]).replace("_", " "), r["box"],
-              r["porosity"], r["k_over_d2"], r["kozeny_carman"], r["ergun"],
-              r["k_over_kc"], r["steps"], r["wall_s"]) for r in shifted],
-            ["{:.0f}", "{:g}", "{}", "{}", "{:.4f}", "{}", "{}", "{}", "{:.3f}", "{:.3e}",
-             "{:.3e}", "{:.3e}", "{:.2f}", "{:.0f}", "{:.0f}"])
+        lines += permeability_table(shifted, "Guo shift",
+                                    lambda r: str(r["guo_shift"]).replace("_", " "))
     cost_rows = read_rows(EXPERIMENTS / "paper_3d_cost.csv")
     if cost_rows:
         lines += ["## Cost of the immersed 3D scene (`--only cost`)", "",

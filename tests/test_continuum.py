@@ -362,7 +362,9 @@ def test_dry_collapse_within_15_percent_of_the_size_converged_dem_ensembles():
     experiments/continuum_dem_ensemble_dem.csv) against granjax's 2D DEM ensembles (three
     pours each, shipped in that CSV) at L_i / d = 24.5, where the DEM's runout no longer
     depends on L_i / d, for a = 0.5, 1, 1.73 and 3: the deposit front (h >= d/2, what a grain
-    deposit's runout is) and H_f within 15 % of the ensemble means at 20 cells across L_i.
+    deposit's runout is) and H_f within 15 % of the ensemble means at 30 cells across L_i
+    (at 20 the thin front of a = 0.5 is not converged: +20 % there,
+    experiments/continuum_dem_ensemble.md).
     Measured (2026-12-24, floor 0.223):
     runout +1, -6, -3, -13 %, H_f +2, +1, -3, -2 % at a = 0.5, 1, 1.73, 3."""
     import sys
